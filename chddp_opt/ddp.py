@@ -1,0 +1,501 @@
+"""Control-limited DDP (Tassa, Mansard, Todorov, ICRA 2014), shared by both CHDDP stages.
+
+The backward pass is compiled with numba and written with small explicit loops (the matrices are
+at most ~10 x 10, where BLAS calls cost more than the arithmetic). At each knot the control step
+solves a small QP over box bounds on ``w`` and, when the model has relaxed modes, the equality
+``sum(dp) = 0`` that keeps ``p`` on the simplex. Feedback gains act only on the free directions: the
+rows of clamped controls are zero and the simplex part lies in the null space of the equality.
+
+Dynamics are treated to first order (iLQG / Gauss-Newton, as in Tassa's iLQG and Crocoddyl's
+BoxFDDP); cost Hessians are exact.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import numba as nb
+import numpy as np
+
+from .models import OCP
+
+# ----------------------------------------------------------------------------------------------
+# numba kernels
+
+
+@nb.njit(cache=True, inline="always")
+def _cholesky(A, L, nf):
+    """In-place lower Cholesky of A[:nf, :nf] into L; False if not positive definite."""
+    for i in range(nf):
+        for j in range(i + 1):
+            s = A[i, j]
+            for q in range(j):
+                s -= L[i, q] * L[j, q]
+            if i == j:
+                if s <= 1e-12:
+                    return False
+                L[i, i] = math.sqrt(s)
+            else:
+                L[i, j] = s / L[j, j]
+    return True
+
+
+@nb.njit(cache=True, inline="always")
+def _chol_solve(L, b, nf):
+    """Solve (L L^T) y = b for the first nf entries, in place on b."""
+    for i in range(nf):
+        s = b[i]
+        for q in range(i):
+            s -= L[i, q] * b[q]
+        b[i] = s / L[i, i]
+    for i in range(nf - 1, -1, -1):
+        s = b[i]
+        for q in range(i + 1, nf):
+            s -= L[q, i] * b[q]
+        b[i] = s / L[i, i]
+
+
+@nb.njit(cache=True)
+def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
+    """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
+
+    Primal active set from d = 0 (feasible: the nominal control satisfies the bounds).
+    Writes d (m,), gains K (m, n) = 0 on clamped rows, free mask. Returns False if H is not
+    positive definite on the free set (the caller raises the regularisation).
+    """
+    m = H.shape[0]
+    n = Qux.shape[1]
+    state = np.zeros(m, np.int64)  # 0 free, -1 at lower, +1 at upper, 2 fixed (lo == hi)
+    for i in range(m):
+        d[i] = 0.0
+        if hi[i] - lo[i] <= 1e-12:
+            state[i] = 2
+        elif lo[i] >= -1e-12:
+            state[i] = -1
+        elif hi[i] <= 1e-12:
+            state[i] = 1
+    idx = np.empty(m, np.int64)
+    nu = 0.0
+    for _ in range(max_iter):
+        nf = 0
+        for i in range(m):
+            if state[i] == 0:
+                idx[nf] = i
+                nf += 1
+        has_eq = False
+        for r in range(nf):
+            i = idx[r]
+            if a[i] != 0.0:
+                has_eq = True
+            for c in range(nf):
+                HF[r, c] = H[i, idx[c]]
+        if nf > 0 and not _cholesky(HF, L, nf):
+            return False
+        # equality-constrained Newton point on the free set
+        for r in range(nf):
+            i = idx[r]
+            s = g[i]
+            for j in range(m):
+                if state[j] != 0:
+                    s += H[i, j] * d[j]
+            y[r] = -s
+        _chol_solve(L, y, nf)
+        nu = 0.0
+        if has_eq:
+            c0 = 0.0
+            for j in range(m):
+                if state[j] != 0:
+                    c0 -= a[j] * d[j]
+            for r in range(nf):
+                z[r] = a[idx[r]]
+            _chol_solve(L, z, nf)
+            az, ay = 0.0, 0.0
+            for r in range(nf):
+                az += a[idx[r]] * z[r]
+                ay += a[idx[r]] * y[r]
+            nu = (ay - c0) / az
+            for r in range(nf):
+                y[r] -= nu * z[r]
+        # step towards it, stopping at the first bound hit
+        step, block, block_side = 1.0, -1, 0
+        for r in range(nf):
+            i = idx[r]
+            p = y[r] - d[i]
+            if p < -1e-14 and d[i] + p < lo[i]:
+                s = (lo[i] - d[i]) / p
+                if s < step:
+                    step, block, block_side = s, i, -1
+            elif p > 1e-14 and d[i] + p > hi[i]:
+                s = (hi[i] - d[i]) / p
+                if s < step:
+                    step, block, block_side = s, i, 1
+        for r in range(nf):
+            i = idx[r]
+            d[i] += step * (y[r] - d[i])
+        if block >= 0:
+            state[block] = block_side
+            d[block] = lo[block] if block_side < 0 else hi[block]
+            continue
+        # optimal on the working set: release the bound with the most negative multiplier
+        worst, worst_val = -1, -1e-10
+        for i in range(m):
+            if state[i] == -1 or state[i] == 1:
+                gi = g[i] + nu * a[i]
+                for j in range(m):
+                    gi += H[i, j] * d[j]
+                lam = gi if state[i] == -1 else -gi
+                if lam < worst_val:
+                    worst, worst_val = i, lam
+        if worst < 0:
+            break
+        state[worst] = 0
+    # gains on the free set, projected onto the null space of the equality
+    nf = 0
+    for i in range(m):
+        free[i] = state[i] == 0
+        if free[i]:
+            idx[nf] = i
+            nf += 1
+        for c in range(n):
+            K[i, c] = 0.0
+    if nf == 0:
+        return True
+    has_eq = False
+    for r in range(nf):
+        if a[idx[r]] != 0.0:
+            has_eq = True
+        for c in range(nf):
+            HF[r, c] = H[idx[r], idx[c]]
+    if not _cholesky(HF, L, nf):
+        return False
+    az = 0.0
+    if has_eq:
+        for r in range(nf):
+            z[r] = a[idx[r]]
+        _chol_solve(L, z, nf)
+        for r in range(nf):
+            az += a[idx[r]] * z[r]
+    for c in range(n):
+        for r in range(nf):
+            tmp[r] = -Qux[idx[r], c]
+        _chol_solve(L, tmp, nf)
+        if has_eq:
+            at = 0.0
+            for r in range(nf):
+                at += a[idx[r]] * tmp[r]
+            for r in range(nf):
+                tmp[r] -= z[r] * at / az
+        for r in range(nf):
+            K[idx[r], c] = tmp[r]
+    return True
+
+
+@nb.njit(cache=True)
+def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
+    """Riccati sweep. D: (T, S) knot derivatives, DT: terminal (1 + n + n*n,).
+
+    dlo, dhi: (T, m) bounds on the step, lower - w_bar and upper - w_bar. Writes k (T, m),
+    K (T, m, n), free (T, m). Returns (ok, dV1, dV2): expected cost change alpha dV1 + alpha^2 dV2.
+    """
+    T = D.shape[0]
+    o_fx = n
+    o_fw = o_fx + n * n
+    o_l = o_fw + n * m
+    o_lx = o_l + 1
+    o_lw = o_lx + n
+    o_lxx = o_lw + m
+    o_lwx = o_lxx + n * n
+    o_lww = o_lwx + m * n
+    Vx = np.empty(n)
+    Vxx = np.empty((n, n))
+    for i in range(n):
+        Vx[i] = DT[1 + i]
+        for j in range(n):
+            Vxx[i, j] = DT[1 + n + i * n + j]
+    Qx = np.empty(n)
+    Qu = np.empty(m)
+    Qxx = np.empty((n, n))
+    Qux = np.empty((m, n))
+    Quu = np.empty((m, m))
+    Huu = np.empty((m, m))
+    VF = np.empty((n, n))  # Vxx fx
+    VW = np.empty((n, m))  # Vxx fw
+    L = np.zeros((m, m))
+    HF = np.zeros((m, m))
+    y = np.empty(m)
+    z = np.empty(m)
+    tmp = np.empty(m)
+    d = np.empty(m)
+    dV1, dV2 = 0.0, 0.0
+    for t in range(T - 1, -1, -1):
+        row = D[t]
+        for i in range(n):
+            for j in range(n):
+                s = 0.0
+                for q in range(n):
+                    s += Vxx[i, q] * row[o_fx + q * n + j]
+                VF[i, j] = s
+            for j in range(m):
+                s = 0.0
+                for q in range(n):
+                    s += Vxx[i, q] * row[o_fw + q * m + j]
+                VW[i, j] = s
+        for i in range(n):
+            s = row[o_lx + i]
+            for q in range(n):
+                s += row[o_fx + q * n + i] * Vx[q]
+            Qx[i] = s
+            for j in range(n):
+                s = row[o_lxx + i * n + j]
+                for q in range(n):
+                    s += row[o_fx + q * n + i] * VF[q, j]
+                Qxx[i, j] = s
+        for i in range(m):
+            s = row[o_lw + i]
+            for q in range(n):
+                s += row[o_fw + q * m + i] * Vx[q]
+            Qu[i] = s
+            for j in range(n):
+                s = row[o_lwx + i * n + j]
+                for q in range(n):
+                    s += row[o_fw + q * m + i] * VF[q, j]
+                Qux[i, j] = s
+            for j in range(m):
+                s = row[o_lww + i * m + j]
+                for q in range(n):
+                    s += row[o_fw + q * m + i] * VW[q, j]
+                Quu[i, j] = s
+        for i in range(m):
+            for j in range(m):
+                Huu[i, j] = 0.5 * (Quu[i, j] + Quu[j, i])
+            Huu[i, i] += mu
+        if not _qp(Huu, Qu, dlo[t], dhi[t], a, Qux, d, K[t], free[t], L, HF, y, z, tmp, qp_iter):
+            return False, 0.0, 0.0
+        Kt = K[t]
+        for i in range(m):
+            k[t, i] = d[i]
+        # expected improvement and value function (Tassa's formulas, with unregularised Quu)
+        for i in range(m):
+            dV1 += d[i] * Qu[i]
+            s = 0.0
+            for j in range(m):
+                s += Quu[i, j] * d[j]
+            dV2 += 0.5 * d[i] * s
+        for i in range(n):
+            s = Qx[i]
+            for r in range(m):
+                qk = 0.0
+                for c in range(m):
+                    qk += Quu[r, c] * d[c]
+                s += Kt[r, i] * (qk + Qu[r]) + Qux[r, i] * d[r]
+            Vx[i] = s
+        for i in range(n):
+            for j in range(i, n):
+                s = Qxx[i, j]
+                for r in range(m):
+                    qk = 0.0
+                    for c in range(m):
+                        qk += Quu[r, c] * Kt[c, j]
+                    s += Kt[r, i] * (qk + Qux[r, j]) + Qux[r, i] * Kt[r, j]
+                Vxx[i, j] = s
+                Vxx[j, i] = s
+    return True, dV1, dV2
+
+
+# ----------------------------------------------------------------------------------------------
+# solver
+
+
+class Status(enum.Enum):
+    CONVERGED = "converged"  # relative cost change or step below tolerance
+    MAX_ITERATIONS = "max_iterations"
+    REGULARISATION_LIMIT = "regularisation_limit"  # no descent step even with mu_max
+    NO_PROGRESS = "no_progress"  # line search failed at every regularisation
+
+    @property
+    def ok(self) -> bool:
+        return self is Status.CONVERGED
+
+
+@dataclass(frozen=True)
+class DDPOptions:
+    """DDP settings (defaults: Tassa's iLQG).
+
+    Attributes:
+        max_iter: outer iterations, >= 1.
+        tol_cost: stop when the relative cost decrease is below this (1e-7).
+        tol_step: stop when mean_t max_i |k_ti| / (|w_ti| + 1) is below this (1e-4).
+        alphas: line-search step sizes, tried in order.
+        mu_init, mu_factor, mu_min, mu_max: regularisation ``Quu + mu I`` and its schedule.
+        armijo: accept a step when actual / expected decrease exceeds this.
+        qp_iter: active-set iterations of the per-knot QP.
+        callbacks: called with an :class:`IterationInfo` after every iteration.
+    """
+
+    max_iter: int = 200
+    tol_cost: float = 1e-7
+    tol_step: float = 1e-4
+    alphas: tuple[float, ...] = tuple(10.0 ** np.linspace(0, -3, 11))
+    mu_init: float = 1.0
+    mu_factor: float = 1.6
+    mu_min: float = 1e-6
+    mu_max: float = 1e10
+    armijo: float = 1e-4
+    qp_iter: int = 50
+    callbacks: tuple[Callable, ...] = ()
+
+    def __post_init__(self):
+        if self.max_iter < 1:
+            raise ValueError(f"max_iter: must be >= 1, got {self.max_iter}")
+        if not (0 < self.mu_min <= self.mu_max and self.mu_factor > 1):
+            raise ValueError("mu_min, mu_max, mu_factor: need 0 < mu_min <= mu_max and mu_factor > 1")
+
+
+@dataclass(frozen=True)
+class IterationInfo:
+    iteration: int
+    cost: float
+    alpha: float
+    mu: float
+    step_norm: float
+    expected: float
+    accepted: bool
+
+
+@dataclass(frozen=True)
+class DDPResult:
+    """Outcome of one DDP solve.
+
+    Attributes:
+        xs: (T+1, n) states; ws: (T, m) controls; k: (T, m) feedforward; K: (T, m, n) gains
+        (zero on clamped directions); free: (T, m) bool, controls not at a bound.
+        cost: total cost; cost_terms: per named term; iterations; status; history (per iteration).
+    """
+
+    status: Status
+    xs: np.ndarray
+    ws: np.ndarray
+    k: np.ndarray
+    K: np.ndarray
+    free: np.ndarray
+    cost: float
+    cost_terms: dict
+    iterations: int
+    seconds: float
+    history: tuple[IterationInfo, ...] = field(repr=False, default=())
+
+    def policy(self, t: int, x: np.ndarray) -> np.ndarray:
+        """Feedback control at knot t: w_t + K_t (x - x_t), clamped by the caller's bounds."""
+        return self.ws[t] + self.K[t] @ (np.asarray(x) - self.xs[t])
+
+    def __str__(self) -> str:
+        terms = ", ".join(f"{k}={v:.4g}" for k, v in self.cost_terms.items())
+        return (f"DDPResult(status={self.status.value}, cost={self.cost:.6g} [{terms}], "
+                f"iterations={self.iterations}, T={len(self.ws)}, {self.seconds * 1e3:.1f} ms)")
+
+
+class VerboseCallback:
+    """Prints one line per iteration."""
+
+    def __call__(self, info: IterationInfo) -> None:
+        flag = "" if info.accepted else "  (rejected)"
+        print(f"iter {info.iteration:4d}  cost {info.cost:.8g}  alpha {info.alpha:.3g}  "
+              f"mu {info.mu:.2g}  |k| {info.step_norm:.2e}{flag}")
+
+
+class HistoryCallback:
+    """Keeps every :class:`IterationInfo` (for plots)."""
+
+    def __init__(self):
+        self.history: list[IterationInfo] = []
+
+    def __call__(self, info: IterationInfo) -> None:
+        self.history.append(info)
+
+
+def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
+              accept: Callable[[np.ndarray, np.ndarray], bool] | None = None) -> DDPResult:
+    """Minimise the OCP's cost from the initial controls ws_init (T, m).
+
+    ``accept(xs, ws)``, if given, must hold for a line-search trial to be accepted (stage 2 uses it
+    to keep every iterate inside the free-space regions); it is assumed to hold for the initial
+    rollout.
+    """
+    t0 = time.perf_counter()
+    model = ocp.model
+    T, n, m = ocp.T, model.n, model.m
+    a = np.zeros(m)
+    if model.simplex is not None:
+        a[model.simplex[0]:model.simplex[1]] = 1.0
+    lower, upper = np.asarray(ocp.lower, float), np.asarray(ocp.upper, float)
+    xs, ws, cost = ocp.simulate(np.clip(np.asarray(ws_init, float), lower, upper))
+    k = np.zeros((T, m))
+    K = np.zeros((T, m, n))
+    free = np.zeros((T, m), np.bool_)
+    mu, dmu = options.mu_init, 1.0
+    history: list[IterationInfo] = []
+    status = Status.MAX_ITERATIONS
+    it = 0
+    for it in range(1, options.max_iter + 1):
+        D, DT = ocp.derivatives(xs, ws)
+        dlo, dhi = lower - ws, upper - ws
+        while True:  # backward pass, raising mu until every knot QP is convex
+            ok, dV1, dV2 = _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, options.qp_iter)
+            if ok:
+                break
+            dmu = max(dmu * options.mu_factor, options.mu_factor)
+            mu = max(mu * dmu, options.mu_min)
+            if mu > options.mu_max:
+                break
+        if not ok:
+            status = Status.REGULARISATION_LIMIT
+            break
+        step_norm = float(np.mean(np.max(np.abs(k) / (np.abs(ws) + 1.0), axis=1)))
+        if step_norm < options.tol_step and dV1 > -1e-12 * max(1.0, abs(cost)):
+            status = Status.CONVERGED
+            _notify(options, history, IterationInfo(it, cost, 0.0, mu, step_norm, 0.0, False))
+            break
+        accepted = False
+        for alpha in options.alphas:
+            xn, wn, cn = ocp.rollout(xs, ws, k, K, alpha)
+            expected = -(alpha * dV1 + alpha * alpha * dV2)
+            if not np.isfinite(cn):
+                continue
+            ratio = (cost - cn) / expected if expected > 0 else np.sign(cost - cn)
+            if ratio > options.armijo and (accept is None or accept(xn, wn)):
+                accepted = True
+                break
+        if accepted:
+            improvement = cost - cn
+            xs, ws = xn, wn
+            prev, cost = cost, cn
+            dmu = min(dmu / options.mu_factor, 1.0 / options.mu_factor)
+            mu = mu * dmu if mu * dmu > options.mu_min else 0.0
+            _notify(options, history, IterationInfo(it, cost, alpha, mu, step_norm, expected, True))
+            if improvement < options.tol_cost * max(abs(prev), 1e-12):
+                status = Status.CONVERGED
+                break
+        else:
+            dmu = max(dmu * options.mu_factor, options.mu_factor)
+            mu = max(mu * dmu, options.mu_min)
+            _notify(options, history, IterationInfo(it, cost, 0.0, mu, step_norm, 0.0, False))
+            if mu > options.mu_max:
+                status = Status.NO_PROGRESS
+                break
+    # final gains about the returned trajectory
+    D, DT = ocp.derivatives(xs, ws)
+    ok, _, _ = _backward(D, DT, n, m, max(mu, options.mu_min), lower - ws, upper - ws, a, k, K, free,
+                         options.qp_iter)
+    return DDPResult(status=status, xs=xs, ws=ws, k=k.copy(), K=K.copy(), free=free.copy(), cost=cost,
+                     cost_terms=ocp.cost_terms(xs, ws), iterations=it, seconds=time.perf_counter() - t0,
+                     history=tuple(history))
+
+
+def _notify(options: DDPOptions, history: list, info: IterationInfo) -> None:
+    history.append(info)
+    for cb in options.callbacks:
+        cb(info)

@@ -1,0 +1,170 @@
+"""Stage 1: hybrid DDP over relaxed modes (Pajarinen et al., IROS 2017) that finds the mode sequence.
+
+The control is ``w = (u, p)`` with ``p`` on the probability simplex and the dynamics
+``sum_a p_a F_a(x, u)``. The cost tracks a reference path with the pseudo-Huber function, penalises
+controls, and adds the mode-sparsity cost ``C_ST sum_a g(p_a)`` (the continuous tent of
+:func:`chddp_opt.costs.sparsity_tent`). Schedule: DDP is solved with ``C_ST = c_st_init``, then
+``C_ST`` is multiplied by ``c_st_factor`` and DDP warm-started again, until every ``p_t`` is within
+``one_hot_tol`` of a vertex of the simplex (or ``max_outer`` solves). The mode sequence is then
+``argmax_a p_t``.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field, replace
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .costs import pseudo_huber, sparsity_tent, state_error
+from .ddp import DDPOptions, DDPResult, solve_ddp
+from .models import OCP, KnotModel, build_model
+from .objective import ObjectiveWeights, control_cost, goal_cost
+from .systems import HybridSystem
+
+
+@dataclass(frozen=True)
+class HDDPOptions:
+    """Stage-1 settings.
+
+    Attributes:
+        c_st_init, c_st_factor: sparsity weight schedule (C_ST grows geometrically per outer solve).
+        max_outer: outer solves at most; one_hot_tol: stop when max_a p_t >= 1 - one_hot_tol.
+        tracking_delta: pseudo-Huber width of the tracking cost (metres / radians).
+        position_weight, angle_weight: tracking weights of pose positions and other state entries.
+        control_weight: weight of the control term; goal_weight: terminal goal term.
+        ddp: options of each inner DDP solve.
+    """
+
+    c_st_init: float = 0.01
+    c_st_factor: float = 3.0
+    max_outer: int = 12
+    one_hot_tol: float = 1e-2
+    tracking_delta: float = 0.5
+    position_weight: float = 1.0
+    angle_weight: float = 0.1
+    control_weight: float = 0.1
+    goal_weight: float = 10.0
+    ddp: DDPOptions = field(default_factory=lambda: DDPOptions(max_iter=60, tol_cost=1e-6))
+
+
+@dataclass(frozen=True)
+class HDDPResult:
+    """Stage-1 outcome: xs (T+1, n), us (T, m), p (T, N_a) relaxed modes, modes (T,) = argmax p."""
+
+    xs: np.ndarray
+    us: np.ndarray
+    p: np.ndarray
+    modes: np.ndarray
+    one_hot: bool
+    outer_iterations: int
+    iterations: int
+    c_st: float
+    seconds: float
+    last: DDPResult = field(repr=False)
+
+    @property
+    def mode_switches(self) -> int:
+        return int(np.count_nonzero(np.diff(self.modes)))
+
+
+@lru_cache(maxsize=32)
+def relaxed_model(system: HybridSystem, options: HDDPOptions) -> KnotModel:
+    n, m, na = system.n, system.m, system.n_modes
+    x, w = ca.SX.sym("x", n), ca.SX.sym("w", m + na)
+    u, p = w[:m], w[m:]
+    r = ca.SX.sym("r", 2 * n + 1)  # reference state, tracking weights, C_ST
+    ref, q, c_st = r[:n], r[n:2 * n], r[2 * n]
+    e = state_error(x, ref, system.angle_indices)
+    tracking = ca.dot(q, pseudo_huber(e, options.tracking_delta))
+    sparsity = c_st * sum(sparsity_tent(p[a], na) for a in range(na)) if na > 1 else ca.SX(0)
+    rT = ca.SX.sym("rT", 2 * n)
+    weights = ObjectiveWeights(goal=options.goal_weight)
+    return build_model(
+        f"{system.name}_relaxed", x, w, r, system.relaxed(x, u, p),
+        {"tracking": tracking, "control": control_cost(system, u, options.control_weight), "sparsity": sparsity},
+        rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], weights.goal)}, simplex=(m, m + na),
+        linearised=("sparsity",))
+
+
+def reference_states(system: HybridSystem, path_xy: np.ndarray, x0: np.ndarray, goal: np.ndarray,
+                     T: int) -> np.ndarray:
+    """Reference states (T+1, n) along a planar path (N, 2), resampled by arc length.
+
+    Positions follow the path; the remaining entries (the heading) go linearly from x0 to the goal,
+    angles along the shorter way round.
+    """
+    from .seeds import resample  # geometry helpers live with the seeds
+
+    xy = resample(np.asarray(path_xy, float), T + 1)
+    s = np.linspace(0.0, 1.0, T + 1)[:, None]
+    d = np.asarray(goal, float) - x0
+    for i in system.angle_indices:
+        d[i] = (d[i] + np.pi) % (2 * np.pi) - np.pi
+    ref = x0 + s * d
+    ix, iy, _ = system.pose
+    ref[:, ix], ref[:, iy] = xy[:, 0], xy[:, 1]
+    return ref
+
+
+def fill_idle_modes(system: HybridSystem, xs: np.ndarray, us: np.ndarray, modes: np.ndarray,
+                    tol: float = 1e-9) -> np.ndarray:
+    """Give knots where every mode has the same effect (e.g. the pusher at rest) the mode of the
+    previous knot (of the next one at the start), so that they add no spurious mode switches."""
+    nxt = system.next_states(xs, us)
+    idle = np.ptp(nxt, axis=1).max(axis=1) <= tol * (1.0 + np.abs(xs).max(axis=1))
+    modes = np.array(modes, int)
+    if idle.all():
+        return np.zeros_like(modes)
+    for t in range(len(modes)):
+        if idle[t] and t > 0:
+            modes[t] = modes[t - 1]
+    first = int(np.argmin(idle))  # leading idle knots take the first active mode
+    modes[:first] = modes[first]
+    return modes
+
+
+def solve_hddp(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, ref: np.ndarray,
+               options: HDDPOptions = HDDPOptions(), us_init: np.ndarray | None = None,
+               p_init: np.ndarray | None = None) -> HDDPResult:
+    """Run stage 1 tracking ``ref`` (T+1, n); returns the mode sequence and its trajectory."""
+    t0 = time.perf_counter()
+    n, m, na = system.n, system.m, system.n_modes
+    T = len(ref) - 1
+    model = relaxed_model(system, options)
+    q = np.full(n, options.angle_weight)
+    ix, iy, _ = system.pose
+    q[[ix, iy]] = options.position_weight
+    params = np.zeros((T, 2 * n + 1))
+    params[:, :n] = ref[:-1]  # the running cost at knot t acts on x_t
+    params[:, n:2 * n] = q
+    lo_u, hi_u = np.max(system.lower, axis=0), np.min(system.upper, axis=0)  # bounds all modes share
+    lower = np.tile(np.concatenate([lo_u, np.zeros(na)]), (T, 1))
+    upper = np.tile(np.concatenate([hi_u, np.ones(na)]), (T, 1))
+    if us_init is None:
+        mid = np.where(np.isfinite(lo_u) & np.isfinite(hi_u), (lo_u + hi_u) / 2, 0.0)
+        us_init = np.tile(mid, (T, 1))
+    if p_init is None:
+        p_init = np.full((T, na), 1.0 / na)
+    ws = np.hstack([us_init, p_init])
+    c_st = options.c_st_init
+    iterations, outer = 0, 0
+    res = None
+    for outer in range(1, options.max_outer + 1):
+        params[:, 2 * n] = c_st
+        ocp = OCP(model, np.asarray(x0, float), params.copy(), np.concatenate([goal, tol]).astype(float),
+                  lower, upper)
+        res = solve_ddp(ocp, ws, options.ddp)
+        iterations += res.iterations
+        ws = res.ws
+        if np.all(ws[:, m:].max(axis=1) >= 1 - options.one_hot_tol):
+            break
+        c_st *= options.c_st_factor
+    p = ws[:, m:]
+    modes = fill_idle_modes(system, res.xs[:-1], ws[:, :m], np.argmax(p, axis=1))
+    return HDDPResult(xs=res.xs, us=ws[:, :m].copy(), p=p.copy(), modes=modes,
+                      one_hot=bool(np.all(p.max(axis=1) >= 1 - options.one_hot_tol)),
+                      outer_iterations=outer, iterations=iterations, c_st=c_st,
+                      seconds=time.perf_counter() - t0, last=res)

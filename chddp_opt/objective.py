@@ -1,0 +1,88 @@
+"""The original objective of a problem and the fixed-mode OCP built on it.
+
+One objective serves every method (CHDDP, KDRRT, MIQP) so that their costs compare:
+
+    J = sum_t w_u |(u_t - c) / s|^2  +  w_goal sum_i phi_1((x_T - x_goal)_i / tol_i)
+
+``c`` and ``s`` are the centre and half-range of the control box (1 where a bound is infinite),
+``tol`` the goal tolerance, ``phi_1`` the pseudo-Huber function, and angle errors are wrapped.
+Term names: ``control`` and ``goal``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+
+import casadi as ca
+import numpy as np
+
+from .costs import pseudo_huber, state_error
+from .models import OCP, KnotModel, build_model
+from .systems import HybridSystem
+
+
+@dataclass(frozen=True)
+class ObjectiveWeights:
+    """Weights of the original objective (see the module docstring)."""
+
+    control: float = 1.0
+    goal: float = 100.0
+
+
+def control_scale(system: HybridSystem) -> tuple[np.ndarray, np.ndarray]:
+    """Centre and half-range (m,) of the control box shared by all modes (1 where unbounded)."""
+    lo, hi = np.max(system.lower, axis=0), np.min(system.upper, axis=0)
+    finite = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+    centre = np.where(finite, (lo + hi) / 2, 0.0)
+    half = np.where(finite, (hi - lo) / 2, 1.0)
+    # one-sided boxes such as v in [0, v_max] penalise v itself, not its distance from v_max / 2
+    centre = np.where(finite & (lo == 0.0), 0.0, centre)
+    half = np.where(finite & (lo == 0.0), hi, half)
+    return centre, half
+
+
+def control_cost(system: HybridSystem, u: ca.SX, weight: float) -> ca.SX:
+    c, s = control_scale(system)
+    return weight * ca.sumsqr((u - ca.DM(c)) / ca.DM(s))
+
+
+def goal_cost(system: HybridSystem, x: ca.SX, goal: ca.SX, tol: ca.SX, weight: float) -> ca.SX:
+    e = state_error(x, goal, system.angle_indices) / tol
+    return weight * ca.sum1(pseudo_huber(e, 1.0))
+
+
+@lru_cache(maxsize=32)
+def fixed_mode_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeights()) -> KnotModel:
+    """Knot model of the original objective with the mode given per knot as a one-hot parameter."""
+    n, m, na = system.n, system.m, system.n_modes
+    x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("p", na)
+    rT = ca.SX.sym("rT", 2 * n)  # goal, tolerance
+    f = system.relaxed(x, u, p)
+    return build_model(f"{system.name}_fixed", x, u, p, f, {"control": control_cost(system, u, weights.control)},
+                       rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], weights.goal)})
+
+
+def one_hot(modes: np.ndarray, n_modes: int) -> np.ndarray:
+    """(T,) ints -> (T, n_modes) one-hot rows."""
+    P = np.zeros((len(modes), n_modes))
+    P[np.arange(len(modes)), np.asarray(modes, int)] = 1.0
+    return P
+
+
+def fixed_mode_ocp(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray,
+                   modes: np.ndarray, weights: ObjectiveWeights = ObjectiveWeights()) -> OCP:
+    """The original objective over controls u with the mode sequence ``modes`` (T,) fixed."""
+    modes = np.asarray(modes, int)
+    return OCP(fixed_mode_model(system, weights), np.asarray(x0, float), one_hot(modes, system.n_modes),
+               np.concatenate([goal, tol]).astype(float), system.lower[modes].copy(),
+               system.upper[modes].copy())
+
+
+def evaluate(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, us: np.ndarray,
+             modes: np.ndarray, weights: ObjectiveWeights = ObjectiveWeights()) -> tuple[float, dict]:
+    """Cost and named terms of controls us (T, m) under modes (T,), for any method's output."""
+    ocp = fixed_mode_ocp(system, x0, goal, tol, modes, weights)
+    xs = system.rollout(x0, us, modes)
+    terms = ocp.cost_terms(xs, np.asarray(us, float))
+    return float(sum(terms.values())), terms

@@ -1,0 +1,160 @@
+"""A hybrid system declared with CasADi expressions: one state, one control, several modes."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from functools import cached_property
+
+import casadi as ca
+import numpy as np
+
+
+def rk4(f: ca.Function, x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
+    """One classical Runge-Kutta step of ``xdot = f(x, u)`` with zero-order-hold ``u``."""
+    k1 = f(x, u)
+    k2 = f(x + dt / 2 * k1, u)
+    k3 = f(x + dt / 2 * k2, u)
+    k4 = f(x + dt * k3, u)
+    return x + dt / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+
+
+def euler(f: ca.Function, x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
+    return x + dt * f(x, u)
+
+
+INTEGRATORS = {"rk4": rk4, "euler": euler}
+
+
+class HybridSystem:
+    """N_a modes ``x' = f_a(x, u)`` over one state ``x`` (n) and control ``u`` (m).
+
+    Args:
+        name: registry name.
+        state, control: CasADi ``SX`` column symbols, (n, 1) and (m, 1).
+        modes: one expression per mode in ``state`` and ``control``: the time derivative when
+            ``continuous`` (discretised with ``integrator`` over ``dt``), else the next state.
+        lower, upper: control bounds, (m,) shared by all modes or (N_a, m) per mode.
+        dt: step length in seconds.
+        footprint: (k, 2) convex polygon in the body frame, or None for a point.
+        pose: indices of (x, y, theta) in the state; theta may be None (no orientation).
+        angle_indices: state entries that are angles (errors are wrapped); default: the pose angle.
+        mode_labels, state_labels, control_labels: names for plots and results.
+        contact: optional ``(x (n,), mode) -> (2,)`` world point where the actuator touches
+            (drawn in animations).
+
+    The system is immutable; compiled derivatives live in :mod:`chddp_opt.models`.
+    """
+
+    def __init__(self, name: str, state: ca.SX, control: ca.SX, modes: Sequence[ca.SX],
+                 lower: Sequence[float] | np.ndarray, upper: Sequence[float] | np.ndarray, *,
+                 dt: float = 0.1, continuous: bool = True, integrator: str = "rk4",
+                 footprint: np.ndarray | None = None, pose: tuple[int, int, int | None] = (0, 1, 2),
+                 angle_indices: Sequence[int] | None = None,
+                 mode_labels: Sequence[str] | None = None, state_labels: Sequence[str] | None = None,
+                 control_labels: Sequence[str] | None = None, contact=None,
+                 params: dict | None = None):
+        if not isinstance(state, ca.SX) or not isinstance(control, ca.SX):
+            raise TypeError("state and control must be casadi.SX symbols")
+        if not modes:
+            raise ValueError("a hybrid system needs at least one mode")
+        if dt <= 0:
+            raise ValueError(f"dt: must be positive, got {dt}")
+        if integrator not in INTEGRATORS:
+            raise ValueError(f"integrator: unknown {integrator!r}, choose from {sorted(INTEGRATORS)}")
+        self.name = name
+        self.n, self.m = state.numel(), control.numel()
+        self.n_modes = len(modes)
+        self.dt = float(dt)
+        self.params = dict(params or {})
+        lo = np.broadcast_to(np.asarray(lower, float), (self.n_modes, self.m)).copy()
+        hi = np.broadcast_to(np.asarray(upper, float), (self.n_modes, self.m)).copy()
+        if np.any(lo > hi):
+            raise ValueError("control bounds: lower exceeds upper")
+        lo.flags.writeable = hi.flags.writeable = False
+        self.lower, self.upper = lo, hi
+        self.footprint = None if footprint is None else np.asarray(footprint, float).reshape(-1, 2)
+        self.pose = pose
+        if angle_indices is None:
+            angle_indices = () if pose[2] is None else (pose[2],)
+        self.angle_indices = tuple(int(i) for i in angle_indices)
+        self.mode_labels = tuple(mode_labels or (f"mode {a}" for a in range(self.n_modes)))
+        self.state_labels = tuple(state_labels or (f"x{i}" for i in range(self.n)))
+        self.control_labels = tuple(control_labels or (f"u{i}" for i in range(self.m)))
+        self._contact = contact
+
+        x, u = ca.SX.sym("x", self.n), ca.SX.sym("u", self.m)
+        steps = []
+        for a, expr in enumerate(modes):
+            fa = ca.Function(f"f{a}", [state, control], [ca.vec(expr)])
+            if fa.numel_out(0) != self.n:
+                raise ValueError(f"mode {a}: dynamics have {fa.numel_out(0)} entries, state has {self.n}")
+            steps.append(INTEGRATORS[integrator](fa, x, u, self.dt) if continuous else fa(x, u))
+        self._x, self._u = x, u
+        self._steps = steps  # discrete maps F_a(x, u), SX in (x, u)
+
+    # -- symbolic pieces used by the model compiler ------------------------------------------
+    def discrete(self, x: ca.SX, u: ca.SX, mode: int) -> ca.SX:
+        """Next state of mode ``mode`` (symbolic)."""
+        return ca.substitute(self._steps[mode], ca.vertcat(self._x, self._u), ca.vertcat(x, u))
+
+    def relaxed(self, x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
+        """Relaxed dynamics ``sum_a p_a F_a(x, u)`` (linear in p)."""
+        return sum(p[a] * self.discrete(x, u, a) for a in range(self.n_modes))
+
+    @cached_property
+    def _step_fn(self) -> ca.Function:
+        p = ca.SX.sym("p", self.n_modes)
+        return ca.Function("step", [self._x, self._u, p], [self.relaxed(self._x, self._u, p)])
+
+    @cached_property
+    def _all_steps_fn(self) -> ca.Function:
+        return ca.Function("all_steps", [self._x, self._u], [ca.vertcat(*self._steps)])
+
+    # -- numeric helpers --------------------------------------------------------------------
+    def step(self, x: np.ndarray, u: np.ndarray, mode: int) -> np.ndarray:
+        """Next state (n,) of mode ``mode`` from x (n,) and u (m,)."""
+        p = np.zeros(self.n_modes)
+        p[mode] = 1.0
+        return np.asarray(self._step_fn(x, u, p)).ravel()
+
+    def next_states(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
+        """Next state under every mode: (T, N_a, n) from xs (T, n) and us (T, m)."""
+        T = len(us)
+        out = np.asarray(self._all_steps_fn.map(T)(np.asarray(xs, float).T, np.asarray(us, float).T))
+        return out.T.reshape(T, self.n_modes, self.n)
+
+    def rollout(self, x0: np.ndarray, us: np.ndarray, modes: np.ndarray) -> np.ndarray:
+        """States (T+1, n) from x0 (n,), controls (T, m) and modes (T,)."""
+        xs = np.empty((len(us) + 1, self.n))
+        xs[0] = x0
+        for t, (u, a) in enumerate(zip(us, modes)):
+            xs[t + 1] = self.step(xs[t], u, int(a))
+        return xs
+
+    def config(self, xs: np.ndarray) -> np.ndarray:
+        """Poses (N, 3) = (x, y, theta) from states (N, n); theta = 0 without orientation."""
+        xs = np.atleast_2d(xs)
+        ix, iy, ith = self.pose
+        th = np.zeros(len(xs)) if ith is None else xs[:, ith]
+        return np.column_stack([xs[:, ix], xs[:, iy], th])
+
+    def footprint_world(self, x: np.ndarray) -> np.ndarray:
+        """Footprint vertices (k, 2) in the world at state x (n,); (1, 2) for a point."""
+        px, py, th = self.config(x)[0]
+        if self.footprint is None:
+            return np.array([[px, py]])
+        c, s = np.cos(th), np.sin(th)
+        return self.footprint @ np.array([[c, s], [-s, c]]) + [px, py]
+
+    def contact_point(self, x: np.ndarray, mode: int) -> np.ndarray | None:
+        """World point (2,) where the actuator touches in ``mode``, or None."""
+        return None if self._contact is None else np.asarray(self._contact(np.asarray(x, float), int(mode)))
+
+    @property
+    def circumradius(self) -> float:
+        """Radius of the smallest origin-centred circle holding the footprint (0 for a point)."""
+        return 0.0 if self.footprint is None else float(np.max(np.linalg.norm(self.footprint, axis=1)))
+
+    def __repr__(self) -> str:
+        return (f"HybridSystem({self.name!r}, n={self.n}, m={self.m}, modes={list(self.mode_labels)}, "
+                f"dt={self.dt})")
