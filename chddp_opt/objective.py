@@ -34,6 +34,7 @@ def control_scale(system: HybridSystem) -> tuple[np.ndarray, np.ndarray]:
     """Centre and half-range (m,) of the control box shared by all modes (1 where unbounded)."""
     lo, hi = np.max(system.lower, axis=0), np.min(system.upper, axis=0)
     finite = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+    lo, hi = np.where(finite, lo, -1.0), np.where(finite, hi, 1.0)
     centre = np.where(finite, (lo + hi) / 2, 0.0)
     half = np.where(finite, (hi - lo) / 2, 1.0)
     # one-sided boxes such as v in [0, v_max] penalise v itself, not its distance from v_max / 2

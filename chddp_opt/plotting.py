@@ -1,0 +1,437 @@
+"""PNG figures and GIF animations (the only module that imports matplotlib; Agg backend).
+
+Every writer is atomic: the figure goes to a temporary file in the target's directory, which is then
+moved over the target with ``os.replace`` (readers never see a half-written file).
+
+Colours are fixed module constants (``OBSTACLE_COLOR``, ``REGION_COLOR``, ...) so that tests and
+users can rely on them; modes use matplotlib's ``tab10`` cycle.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import matplotlib
+
+matplotlib.use("Agg")  # noqa: E402  (before pyplot)
+import numpy as np  # noqa: E402
+from matplotlib.animation import PillowWriter  # noqa: E402
+from matplotlib.collections import LineCollection  # noqa: E402
+from matplotlib.figure import Figure  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
+from matplotlib.patches import Rectangle  # noqa: E402
+
+__all__ = ["plot_solution", "animate_solution", "plot_history", "region_vertices",
+           "OBSTACLE_COLOR", "REGION_COLOR", "SEED_COLOR", "START_COLOR", "GOAL_COLOR",
+           "BACKGROUND_COLOR", "mode_color"]
+
+OBSTACLE_COLOR = "#4d4d4d"     # solid, opaque
+BACKGROUND_COLOR = "#ffffff"   # inside the workspace
+OUTSIDE_COLOR = "#e6e6e6"      # figure background outside the workspace
+REGION_COLOR = "#4c9be8"       # translucent convex regions
+SEED_COLOR = "#8c564b"         # dashed seed paths
+START_COLOR = "#2ca02c"
+GOAL_COLOR = "#d62728"
+PUSHER_COLOR = "#ff7f0e"
+
+Workspace = Any  # ((xmin, ymin), (xmax, ymax)) or an object with .workspace
+
+
+def mode_color(a: int) -> str:
+    """Colour of mode ``a`` (tab10 cycle, skipping the start/goal greens and reds)."""
+    cycle = ["#1f77b4", "#9467bd", "#17becf", "#bcbd22", "#e377c2", "#ff7f0e", "#7f7f7f",
+             "#8c564b", "#2ca02c", "#d62728"]
+    return cycle[int(a) % len(cycle)]
+
+
+# --------------------------------------------------------------------------------------------
+# helpers
+# --------------------------------------------------------------------------------------------
+
+def _bounds(ws: Workspace) -> tuple[float, float, float, float]:
+    """(xmin, ymin, xmax, ymax) from ``((xmin, ymin), (xmax, ymax))`` or an object with it."""
+    ws = getattr(ws, "workspace", ws)
+    (x0, y0), (x1, y1) = np.asarray(ws, float).reshape(2, 2)
+    return float(x0), float(y0), float(x1), float(y1)
+
+
+def _obstacle_rings(obstacles: Sequence[Any] | None) -> list[np.ndarray]:
+    """(k, 2) exterior rings from arrays or shapely polygons (multi-polygons are split)."""
+    rings: list[np.ndarray] = []
+    for o in obstacles or ():
+        if hasattr(o, "geoms"):
+            rings.extend(_obstacle_rings(list(o.geoms)))
+        elif hasattr(o, "exterior"):
+            rings.append(np.asarray(o.exterior.coords, float)[:, :2])
+        else:
+            rings.append(np.asarray(o, float).reshape(-1, 2))
+    return rings
+
+
+def region_vertices(A: np.ndarray, b: np.ndarray,
+                    bounds: tuple[float, float, float, float] | None = None) -> np.ndarray | None:
+    """Vertices (k, 2), counter-clockwise, of the 2D polytope ``{x : A x <= b}``.
+
+    A is (r, 2), b is (r,). The polytope is clipped to ``bounds`` = (xmin, ymin, xmax, ymax) when
+    given (so unbounded regions still draw). The interior point for
+    ``scipy.spatial.HalfspaceIntersection`` is the Chebyshev centre (an LP). Returns None when the
+    polytope is empty or has no interior.
+    """
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+    A = np.asarray(A, float).reshape(-1, 2)
+    b = np.asarray(b, float).reshape(-1)
+    if bounds is not None:
+        x0, y0, x1, y1 = bounds
+        A = np.vstack([A, [[-1, 0], [1, 0], [0, -1], [0, 1]]])
+        b = np.concatenate([b, [-x0, x1, -y0, y1]])
+    norms = np.linalg.norm(A, axis=1)
+    keep = norms > 1e-12
+    if np.any(~keep & (b < 0)):
+        return None  # 0 <= b violated: empty
+    A, b, norms = A[keep], b[keep], norms[keep]
+    # Chebyshev centre: max r s.t. A x + |a_i| r <= b, r >= 0
+    res = linprog(c=[0, 0, -1], A_ub=np.column_stack([A, norms]), b_ub=b,
+                  bounds=[(None, None), (None, None), (0, None)], method="highs")
+    if res.status != 0 or res.x[2] <= 1e-9:
+        return None
+    centre = res.x[:2]
+    try:
+        hs = HalfspaceIntersection(np.column_stack([A, -b]), centre)
+        pts = hs.intersections
+        hull = ConvexHull(pts)
+    except Exception:  # degenerate (qhull)
+        return None
+    return pts[hull.vertices]  # ConvexHull in 2D lists vertices counter-clockwise
+
+
+def _atomic_save(path: str | os.PathLike, write: Callable[[str], None]) -> str:
+    """Call ``write(tmp)`` with a temp file next to ``path``, then move it over ``path``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
+    os.close(fd)
+    try:
+        write(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return str(path)
+
+
+def _draw_environment(ax, bounds, obstacles) -> None:
+    x0, y0, x1, y1 = bounds
+    ax.set_facecolor(OUTSIDE_COLOR)
+    ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, facecolor=BACKGROUND_COLOR,
+                           edgecolor="black", linewidth=1.5, zorder=0))
+    for ring in _obstacle_rings(obstacles):
+        ax.add_patch(MplPolygon(ring, closed=True, facecolor=OBSTACLE_COLOR,
+                                edgecolor=OBSTACLE_COLOR, linewidth=0.8, alpha=1.0, zorder=3))
+    pad = 0.03 * max(x1 - x0, y1 - y0)
+    ax.set_xlim(x0 - pad, x1 + pad)
+    ax.set_ylim(y0 - pad, y1 + pad)
+    ax.set_aspect("equal", adjustable="box")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+
+
+def _footprint_outline(ax, system, x: np.ndarray, color: str, *, lw: float = 1.0,
+                       alpha: float = 0.9, zorder: int = 6, fill: bool = False):
+    """Draw the footprint at state x; returns the artist (a polygon or a marker)."""
+    verts = np.asarray(system.footprint_world(np.asarray(x, float)), float).reshape(-1, 2)
+    if len(verts) >= 3:
+        patch = MplPolygon(verts, closed=True, fill=fill, facecolor=color if fill else "none",
+                           edgecolor=color, linewidth=lw, alpha=alpha, zorder=zorder)
+        ax.add_patch(patch)
+        return patch
+    (line,) = ax.plot(verts[:, 0], verts[:, 1], "o", color=color, markersize=4, alpha=alpha,
+                      zorder=zorder)
+    return line
+
+
+def _mode_label(system, a: int) -> str:
+    labels = getattr(system, "mode_labels", None) if system is not None else None
+    if labels is not None and 0 <= int(a) < len(labels):
+        return str(labels[int(a)])
+    return f"mode {int(a)}"
+
+
+def _positions(xs: np.ndarray, system) -> np.ndarray:
+    """(N, 2) positions of states (N, n): ``system.config`` if given, else the first two columns."""
+    xs = np.atleast_2d(np.asarray(xs, float))
+    if system is not None and hasattr(system, "config"):
+        return np.asarray(system.config(xs), float)[:, :2]
+    return xs[:, :2]
+
+
+def _figure(figsize: tuple[float, float], dpi: int) -> tuple[Figure, Any]:
+    fig = Figure(figsize=figsize, dpi=dpi)
+    ax = fig.add_subplot(1, 1, 1)
+    return fig, ax
+
+
+# --------------------------------------------------------------------------------------------
+# solution figure
+# --------------------------------------------------------------------------------------------
+
+def _solution_figure(env_workspace: Workspace, obstacles, regions=None, seed_paths=None, xs=None,
+                     modes=None, system=None, title: str = "", *, start=None, goal=None,
+                     figsize: tuple[float, float] = (7.0, 7.0), dpi: int = 100,
+                     footprint_every: int = 10) -> tuple[Figure, Any]:
+    bounds = _bounds(env_workspace)
+    fig, ax = _figure(figsize, dpi)
+    _draw_environment(ax, bounds, obstacles)
+    handles: list[Any] = []
+
+    # regions (below obstacles so that obstacle pixels keep their colour)
+    n_regions = 0
+    for A, b in regions or ():
+        verts = region_vertices(A, b, bounds)
+        if verts is None:
+            continue
+        ax.add_patch(MplPolygon(verts, closed=True, facecolor=REGION_COLOR, edgecolor=REGION_COLOR,
+                                alpha=0.18, linewidth=0.8, zorder=1))
+        n_regions += 1
+    if n_regions:
+        handles.append(MplPolygon([[0, 0]], facecolor=REGION_COLOR, alpha=0.3,
+                                  label=f"regions ({n_regions})"))
+
+    for i, sp in enumerate(seed_paths or ()):
+        sp = np.asarray(sp, float).reshape(-1, 2)
+        ax.plot(sp[:, 0], sp[:, 1], linestyle="--", color=SEED_COLOR, linewidth=1.2, alpha=0.8,
+                zorder=4, label="seed paths" if i == 0 else None)
+    if seed_paths:
+        handles.append(Line2D([], [], linestyle="--", color=SEED_COLOR, label="seed paths"))
+
+    if xs is not None:
+        xs = np.atleast_2d(np.asarray(xs, float))
+        P = _positions(xs, system)
+        T = len(xs) - 1
+        md = np.zeros(max(T, 0), int) if modes is None else np.asarray(modes, int).reshape(-1)
+        if T > 0:
+            segs = np.stack([P[:-1], P[1:]], axis=1)  # (T, 2, 2)
+            for a in np.unique(md[:T]):
+                sel = md[:T] == a
+                ax.add_collection(LineCollection(segs[sel], colors=mode_color(a), linewidths=2.2,
+                                                 zorder=5, capstyle="round"))
+                handles.append(Line2D([], [], color=mode_color(a), linewidth=2.2,
+                                      label=_mode_label(system, a) if modes is not None
+                                      else "trajectory"))
+        if system is not None and hasattr(system, "footprint_world"):
+            step = max(1, int(footprint_every))
+            knots = list(range(0, T + 1, step))
+            if knots[-1] != T:
+                knots.append(T)
+            for k in knots:
+                a = md[min(k, T - 1)] if T > 0 else 0
+                _footprint_outline(ax, system, xs[k], mode_color(a), lw=0.9, alpha=0.75)
+        if start is None:
+            start = xs[0]
+    if start is None and seed_paths:
+        start = np.asarray(seed_paths[0], float).reshape(-1, 2)[0]
+    if goal is None and seed_paths:
+        goal = np.asarray(seed_paths[0], float).reshape(-1, 2)[-1]
+    if goal is None and xs is not None:
+        goal = np.atleast_2d(xs)[-1]
+
+    for state, color, marker, label in ((start, START_COLOR, "o", "start"),
+                                        (goal, GOAL_COLOR, "*", "goal")):
+        if state is None:
+            continue
+        state = np.asarray(state, float).reshape(-1)
+        pos = _positions(state[None, :], system)[0] if len(state) > 2 else state[:2]
+        if system is not None and len(state) == getattr(system, "n", -1):
+            _footprint_outline(ax, system, state, color, lw=1.8, alpha=1.0, zorder=7)
+        ax.plot(pos[0], pos[1], marker, color=color, markersize=11 if marker == "*" else 8,
+                markeredgecolor="black", markeredgewidth=0.6, zorder=8)
+        handles.append(Line2D([], [], marker=marker, linestyle="none", color=color,
+                              markeredgecolor="black", markersize=9, label=label))
+
+    if title:
+        ax.set_title(title)
+    if handles:
+        ax.legend(handles=handles, loc="upper center", bbox_to_anchor=(0.5, -0.12),
+                  ncol=min(4, len(handles)), fontsize=8, frameon=False)
+    fig.subplots_adjust(left=0.1, right=0.97, top=0.93, bottom=0.2)
+    return fig, ax
+
+
+def plot_solution(path: str | os.PathLike, env_workspace: Workspace, obstacles: Sequence[Any],
+                  regions: Sequence[tuple[np.ndarray, np.ndarray]] | None = None,
+                  seed_paths: Sequence[np.ndarray] | None = None, xs: np.ndarray | None = None,
+                  modes: np.ndarray | None = None, system: Any = None, title: str = "", *,
+                  start: np.ndarray | None = None, goal: np.ndarray | None = None,
+                  figsize: tuple[float, float] = (7.0, 7.0), dpi: int = 100,
+                  footprint_every: int = 10) -> str:
+    """Write a PNG of the environment, regions, seed paths and a trajectory. Returns the path.
+
+    Args:
+        path: output PNG (written atomically; parent directories are created).
+        env_workspace: ``((xmin, ymin), (xmax, ymax))`` or an object with ``.workspace``.
+        obstacles: list of (k, 2) vertex arrays (or shapely polygons), drawn in ``OBSTACLE_COLOR``.
+        regions: list of ``(A (r, 2), b (r,))`` half-space pairs ``A x <= b``, drawn translucent
+            (clipped to the workspace).
+        seed_paths: list of (N, 2) polylines, drawn dashed.
+        xs: states (T+1, n); positions via ``system.config`` (first two columns without a system).
+        modes: (T,) mode of each step; the segment xs[t] -> xs[t+1] gets ``mode_color(modes[t])``
+            and the legend reads ``system.mode_labels``.
+        system: object with ``config``, ``footprint_world`` and ``mode_labels``
+            (docs/INTERFACES.md); footprints are outlined every ``footprint_every`` knots.
+        title: figure title.
+        start, goal: states (n,) or positions (2,) for the markers; default xs[0] and the last
+            point of the first seed path (else xs[-1]).
+        figsize, dpi: the PNG is ``figsize * dpi`` pixels (700 x 700 by default).
+    """
+    fig, _ = _solution_figure(env_workspace, obstacles, regions, seed_paths, xs, modes, system,
+                              title, start=start, goal=goal, figsize=figsize, dpi=dpi,
+                              footprint_every=footprint_every)
+    return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+
+
+# --------------------------------------------------------------------------------------------
+# animation
+# --------------------------------------------------------------------------------------------
+
+def animation_frames(T: int, max_frames: int = 80) -> np.ndarray:
+    """Knot indices (F,) shown by :func:`animate_solution` for T steps: all T+1 knots, or
+    ``max_frames`` evenly spaced ones (always including 0 and T)."""
+    if T + 1 <= max_frames:
+        return np.arange(T + 1)
+    return np.unique(np.round(np.linspace(0, T, max(2, int(max_frames)))).astype(int))
+
+
+def animate_solution(path: str | os.PathLike, env_workspace: Workspace, obstacles: Sequence[Any],
+                     xs: np.ndarray, modes: np.ndarray | None, system: Any, fps: int = 15,
+                     max_frames: int = 80, *, title: str = "", goal: np.ndarray | None = None,
+                     figsize: tuple[float, float] = (6.0, 6.0), dpi: int = 80) -> str:
+    """Write a GIF of the footprint moving along xs (T+1, n) with modes (T,). Returns the path.
+
+    Frames show knots :func:`animation_frames` (T, max_frames) -- at most ``max_frames`` frames.
+    Each frame draws the path so far (coloured by mode), the footprint in the current mode's
+    colour and, when ``system.contact_point(x, mode)`` is not None, the pusher as a dot with a short
+    arrow along the push direction (the contact point's velocity, which equals the pusher's under
+    sticking contact; towards the body centre when the box is at rest). A time label makes every
+    frame distinct (Pillow merges identical consecutive frames).
+    """
+    xs = np.atleast_2d(np.asarray(xs, float))
+    T = len(xs) - 1
+    md = np.zeros(max(T, 1), int) if modes is None else np.asarray(modes, int).reshape(-1)
+    if len(md) == 0:
+        md = np.zeros(1, int)
+    bounds = _bounds(env_workspace)
+    P = _positions(xs, system)
+    dt = float(getattr(system, "dt", 1.0) or 1.0)
+    frames = animation_frames(T, max_frames)
+    arrow_len = 0.06 * max(bounds[2] - bounds[0], bounds[3] - bounds[1])
+
+    fig, ax = _figure(figsize, dpi)
+    _draw_environment(ax, bounds, obstacles)
+    ax.plot(P[:, 0], P[:, 1], color="#bbbbbb", linewidth=1.0, zorder=4)
+    if goal is None:
+        goal = xs[-1]
+    goal = np.asarray(goal, float).reshape(-1)
+    if system is not None and len(goal) == getattr(system, "n", -1):
+        _footprint_outline(ax, system, goal, GOAL_COLOR, lw=1.5, alpha=0.8, zorder=5)
+    gpos = _positions(goal[None, :], system)[0] if len(goal) > 2 else goal[:2]
+    ax.plot(gpos[0], gpos[1], "*", color=GOAL_COLOR, markersize=11, markeredgecolor="black",
+            markeredgewidth=0.6, zorder=8)
+    if title:
+        ax.set_title(title)
+    fig.subplots_adjust(left=0.12, right=0.97, top=0.92, bottom=0.1)
+    dynamic: list[Any] = []
+
+    def contact(k: int, a: int) -> tuple[np.ndarray, np.ndarray] | None:
+        fn = getattr(system, "contact_point", None)
+        if fn is None:
+            return None
+        cp = fn(xs[k], int(a))
+        if cp is None:
+            return None
+        cp = np.asarray(cp, float).reshape(2)
+        nxt = fn(xs[min(k + 1, T)], int(a))
+        d = (np.asarray(nxt, float).reshape(2) - cp) if (nxt is not None and k < T) else np.zeros(2)
+        if np.linalg.norm(d) < 1e-9:
+            d = P[k] - cp  # at rest: point at the body centre
+        nrm = np.linalg.norm(d)
+        return cp, (d / nrm if nrm > 1e-12 else np.array([1.0, 0.0]))
+
+    writer = PillowWriter(fps=fps)
+
+    def write(tmp: str) -> None:
+        with writer.saving(fig, tmp, dpi):
+            for k in frames:
+                for art in dynamic:
+                    art.remove()
+                dynamic.clear()
+                a = int(md[min(k, len(md) - 1)])
+                if k > 0:
+                    segs = np.stack([P[:k], P[1:k + 1]], axis=1)
+                    lc = LineCollection(segs, colors=[mode_color(m) for m in md[:k]],
+                                        linewidths=2.0, zorder=5)
+                    ax.add_collection(lc)
+                    dynamic.append(lc)
+                if system is not None and hasattr(system, "footprint_world"):
+                    dynamic.append(_footprint_outline(ax, system, xs[k], mode_color(a), lw=2.0,
+                                                      alpha=0.5, zorder=6, fill=True))
+                c = contact(k, a) if system is not None else None
+                if c is not None:
+                    cp, d = c
+                    tail = cp - d * arrow_len
+                    dynamic.append(ax.annotate("", xy=cp, xytext=tail, zorder=9,
+                                               arrowprops=dict(arrowstyle="->", color=PUSHER_COLOR,
+                                                               lw=2.0)))
+                    (dot,) = ax.plot(cp[0], cp[1], "o", color=PUSHER_COLOR, markersize=7,
+                                     markeredgecolor="black", markeredgewidth=0.5, zorder=10)
+                    dynamic.append(dot)
+                label = f"t = {k * dt:.1f} s  (knot {k}/{T})  {_mode_label(system, a)}"
+                dynamic.append(ax.text(0.02, 0.98, label, transform=ax.transAxes, ha="left",
+                                       va="top", fontsize=8, zorder=11,
+                                       bbox=dict(facecolor="white", alpha=0.8, edgecolor="none")))
+                writer.grab_frame()
+
+    return _atomic_save(path, write)
+
+
+# --------------------------------------------------------------------------------------------
+# optimisation history
+# --------------------------------------------------------------------------------------------
+
+def plot_history(path: str | os.PathLike, history: Sequence[dict], *, title: str = "",
+                 figsize: tuple[float, float] = (6.0, 4.0), dpi: int = 100) -> str:
+    """Line plot of cost against iteration. Returns the path.
+
+    ``history`` is a list of dicts with keys ``'iter'`` and ``'cost'``; an optional ``'stage'``
+    (or ``'method'``) key draws one line per stage. Uses a log scale when all costs are positive
+    and span more than two decades. An empty history writes an empty, labelled plot.
+    """
+    fig, ax = _figure(figsize, dpi)
+    groups: dict[str, list[tuple[float, float]]] = {}
+    for h in history:
+        key = str(h.get("stage", h.get("method", "")))
+        groups.setdefault(key, []).append((float(h["iter"]), float(h["cost"])))
+    costs = [c for g in groups.values() for _, c in g if np.isfinite(c)]
+    for i, (key, pts) in enumerate(groups.items()):
+        pts_a = np.array(pts)
+        ax.plot(pts_a[:, 0], pts_a[:, 1], marker=".", color=mode_color(i),
+                label=key if key else None)
+    if costs and min(costs) > 0 and max(costs) / min(costs) > 100:
+        ax.set_yscale("log")
+    if not history:
+        ax.text(0.5, 0.5, "no iterations", transform=ax.transAxes, ha="center", va="center")
+    if any(k for k in groups):
+        ax.legend(fontsize=8)
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("cost")
+    ax.grid(True, alpha=0.3)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))

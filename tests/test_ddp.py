@@ -1,0 +1,151 @@
+"""DDP core against independent truth: IPOPT on the same discretised problem, brute-force QPs."""
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from chddp_opt.ddp import DDPOptions, HistoryCallback, Status, _qp, solve_ddp
+from chddp_opt.models import OCP, build_model
+from chddp_opt.objective import ObjectiveWeights, control_cost, fixed_mode_ocp, goal_cost
+from chddp_opt.systems import make_system
+
+TIGHT = DDPOptions(max_iter=500, tol_cost=1e-12, tol_step=1e-9, mu_init=1e-6)
+
+
+def unicycle_ocp(T, x0=(-1.0, -1.0, 1.0), bound=np.inf):
+    s = make_system("unicycle")
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+    model = build_model("unicycle_lqr", x, u, ca.SX.sym("r", 0), s.discrete(x, u, 0),
+                        {"state": 0.5 * ca.sumsqr(x), "control": 0.5 * ca.sumsqr(u)},
+                        ca.SX.sym("rT", 0), {"terminal": 0.5 * ca.sumsqr(x)})
+    b = np.full((T, 2), bound)
+    return s, OCP(model, np.array(x0), np.zeros((T, 0)), np.zeros(0), -b, b)
+
+
+def ipopt_reference(step, stage_cost, terminal_cost, x0, T, n, m, lo, hi, w0):
+    """Multiple shooting with IPOPT: min sum l(x_t, u_t) + l_T(x_T), x_{t+1} = step(x_t, u_t)."""
+    X = ca.MX.sym("X", n, T + 1)
+    U = ca.MX.sym("U", m, T)
+    J, g = 0, [X[:, 0] - x0]
+    for t in range(T):
+        J += stage_cost(X[:, t], U[:, t], t)
+        g.append(X[:, t + 1] - step(X[:, t], U[:, t], t))
+    J += terminal_cost(X[:, T])
+    z = ca.vertcat(ca.vec(X), ca.vec(U))
+    solver = ca.nlpsol("s", "ipopt", {"x": z, "f": J, "g": ca.vertcat(*g)},
+                       {"ipopt.print_level": 0, "print_time": False, "ipopt.tol": 1e-12,
+                        "ipopt.constr_viol_tol": 1e-12, "ipopt.max_iter": 3000})
+    lbz = np.concatenate([np.full(n * (T + 1), -np.inf), lo.ravel()])
+    ubz = np.concatenate([np.full(n * (T + 1), np.inf), hi.ravel()])
+    zinit = np.concatenate([np.zeros(n * (T + 1)), w0.ravel()])
+    sol = solver(x0=zinit, lbx=lbz, ubx=ubz, lbg=0, ubg=0)
+    assert solver.stats()["success"]
+    return float(sol["f"]), np.asarray(sol["x"][n * (T + 1):]).reshape(T, m)
+
+
+@pytest.mark.parametrize("T, expected", [(100, 17.238749), (200, 17.507575)])
+def test_unicycle_matches_ipopt_and_crocoddyl_costs(T, expected):
+    s, ocp = unicycle_ocp(T)
+    res = solve_ddp(ocp, np.zeros((T, 2)), TIGHT)
+    assert res.status is Status.CONVERGED
+    f = lambda x, u, t: s._step_fn(x, u, 1)
+    ref, _ = ipopt_reference(f, lambda x, u, t: 0.5 * ca.sumsqr(x) + 0.5 * ca.sumsqr(u),
+                             lambda x: 0.5 * ca.sumsqr(x), np.array([-1.0, -1, 1]), T, 3, 2,
+                             np.full((T, 2), -np.inf), np.full((T, 2), np.inf), np.zeros((T, 2)))
+    assert res.cost == pytest.approx(ref, rel=1e-4)
+    assert res.cost == pytest.approx(expected, rel=1e-6)  # Crocoddyl's value (SPEC 8)
+
+
+def test_bounded_unicycle_matches_ipopt_with_active_bounds():
+    T, bound = 100, 0.4
+    s, ocp = unicycle_ocp(T, bound=bound)
+    res = solve_ddp(ocp, np.zeros((T, 2)), TIGHT)
+    f = lambda x, u, t: s._step_fn(x, u, 1)
+    b = np.full((T, 2), bound)
+    ref, u_ref = ipopt_reference(f, lambda x, u, t: 0.5 * ca.sumsqr(x) + 0.5 * ca.sumsqr(u),
+                                 lambda x: 0.5 * ca.sumsqr(x), np.array([-1.0, -1, 1]), T, 3, 2, -b, b,
+                                 np.zeros((T, 2)))
+    active = np.abs(np.abs(res.ws) - bound) < 1e-7
+    assert active.sum() >= 5, "the bounds must bind in this test"
+    assert np.all(np.abs(res.ws) <= bound + 1e-12)
+    assert res.cost == pytest.approx(ref, rel=1e-4)
+    assert np.all(res.K[active.any(axis=1) & active[:, 0], 0] == 0.0)  # no feedback on clamped v
+
+
+def test_box_pushing_single_face_matches_ipopt_with_active_bounds():
+    s = make_system("box_pushing")
+    T = 60
+    x0, goal, tol = np.zeros(3), np.array([3.0, 0.6, 0.4]), np.array([0.1, 0.1, 0.2])
+    ocp = fixed_mode_ocp(s, x0, goal, tol, np.zeros(T, int))
+    w0 = np.tile([0.25, 0.0], (T, 1))
+    res = solve_ddp(ocp, w0, TIGHT)
+    w = ObjectiveWeights()
+    step = lambda x, u, t: s._step_fn(x, u, np.eye(4)[0])
+    ref, u_ref = ipopt_reference(step, lambda x, u, t: control_cost(s, u, w.control),
+                                 lambda x: goal_cost(s, x, goal, tol, w.goal), x0, T, 3, 2,
+                                 ocp.lower, ocp.upper, w0)
+    at_vmax = np.abs(res.ws[:, 0] - s.upper[0, 0]) < 1e-7
+    assert at_vmax.sum() >= 5, "the speed bound must bind in this test"
+    assert res.cost == pytest.approx(ref, rel=1e-4)
+    np.testing.assert_allclose(res.ws, u_ref, atol=2e-3)
+
+
+def test_history_callback_and_monotone_cost():
+    _, ocp = unicycle_ocp(80)
+    hist = HistoryCallback()
+    res = solve_ddp(ocp, np.zeros((80, 2)), DDPOptions(callbacks=(hist,)))
+    costs = [h.cost for h in hist.history if h.accepted]
+    assert len(costs) >= 2 and all(b <= a for a, b in zip(costs, costs[1:]))
+    assert costs[-1] == pytest.approx(res.cost)
+    assert "converged" in str(res)
+
+
+def _brute_force_qp(H, g, lo, hi, a):
+    """Enumerate active sets (each variable free, at lower or at upper) and keep the best feasible KKT point."""
+    import itertools
+    m = len(g)
+    best, best_val = None, np.inf
+    for states in itertools.product((0, -1, 1), repeat=m):
+        fixed = np.array([s != 0 for s in states])
+        d = np.where(np.array(states) < 0, lo, hi) * fixed
+        F = ~fixed
+        if F.any():
+            HF = H[np.ix_(F, F)]
+            rhs = -(g[F] + H[np.ix_(F, fixed)] @ d[fixed])
+            aF = a[F]
+            if np.any(aF):
+                KKT = np.block([[HF, aF[:, None]], [aF[None], np.zeros((1, 1))]])
+                sol = np.linalg.solve(KKT, np.concatenate([rhs, [-a[fixed] @ d[fixed]]]))
+                d[F] = sol[:-1]
+            else:
+                d[F] = np.linalg.solve(HF, rhs)
+        if np.all(d >= lo - 1e-9) and np.all(d <= hi + 1e-9) and abs(a @ d) < 1e-9:
+            val = 0.5 * d @ H @ d + g @ d
+            if val < best_val:
+                best, best_val = d, val
+    return best, best_val
+
+
+@pytest.mark.parametrize("seed", range(20))
+def test_knot_qp_matches_brute_force(seed):
+    rng = np.random.default_rng(seed)
+    m_u, na = 2, 3
+    m = m_u + na
+    A = rng.normal(size=(m, m))
+    H = A @ A.T + 0.1 * np.eye(m)
+    g = rng.normal(size=m) * 3
+    p = rng.dirichlet(np.ones(na))
+    p[rng.integers(na)] = 0.0
+    p /= p.sum()
+    lo = np.concatenate([rng.uniform(-1, -0.01, m_u), -p])
+    hi = np.concatenate([rng.uniform(0.01, 1, m_u), 1 - p])
+    a = np.concatenate([np.zeros(m_u), np.ones(na)])
+    d, K, free = np.zeros(m), np.zeros((m, 3)), np.zeros(m, np.bool_)
+    Qux = rng.normal(size=(m, 3))
+    ws = [np.zeros((m, m)), np.zeros((m, m)), np.zeros(m), np.zeros(m), np.zeros(m)]
+    assert _qp(H, g, lo, hi, a, Qux, d, K, free, *ws, 100)
+    ref, ref_val = _brute_force_qp(H, g, lo, hi, a)
+    assert 0.5 * d @ H @ d + g @ d == pytest.approx(ref_val, abs=1e-9)
+    assert abs(a @ d) < 1e-12 and np.all(d >= lo - 1e-12) and np.all(d <= hi + 1e-12)
+    assert np.all(K[~free] == 0.0)
+    assert np.allclose(a @ K, 0.0)  # gains keep p on the simplex

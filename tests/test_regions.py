@@ -1,0 +1,148 @@
+"""IRIS regions: convex, inside the workspace, disjoint from the inflated obstacles; coverage;
+the vertex and circle containment tests against shapely."""
+
+import numpy as np
+import pytest
+import shapely
+
+from chddp_opt.environment import Environment, place_footprint
+from chddp_opt.regions import (
+    Regions,
+    circles_in_regions,
+    compute_regions,
+    convex_pieces,
+    footprints_in_regions,
+    region_index_vertices,
+    region_indices_vertices,
+    region_polygon,
+)
+
+OBST5 = [
+    [[2, 2], [3, 2], [3, 5], [2, 5]],
+    [[5, 0], [6, 0], [6, 4], [5, 4]],
+    [[5, 6], [8, 6], [8, 7], [5, 7]],
+    [[1, 7], [3, 7], [2, 9]],
+    [[7, 2], [9, 2], [9, 3], [8, 3], [8, 4.5], [7, 4.5]],  # non-convex (L shape)
+]
+
+
+@pytest.fixture(scope="module")
+def env():
+    return Environment.from_lists([[0, 0], [10, 10]], OBST5)
+
+
+@pytest.fixture(scope="module")
+def regions(env):
+    return compute_regions(env, 0.3, coverage_target=0.9, max_regions=30)
+
+
+def test_regions_are_valid(env, regions):
+    assert isinstance(regions, Regions) and len(regions) >= 2
+    assert regions.inflation == 0.3 and regions.seconds > 0
+    inflated = env.inflated_obstacles(0.3)
+    ws = env.shrunk_workspace(0.3)
+    for A, b, poly in zip(regions.A, regions.b, regions.polygons()):
+        assert A.shape[1] == 2 and b.shape == (A.shape[0],)
+        assert poly.area > 0
+        # convex: it equals its hull, and vertices satisfy A v <= b
+        assert poly.area == pytest.approx(poly.convex_hull.area, rel=1e-9)
+        v = np.asarray(poly.exterior.coords)
+        assert np.all(v @ A.T - b <= 1e-9)
+        assert ws.buffer(1e-9).covers(poly)
+        for o in inflated:
+            assert not poly.intersects(o)
+
+
+def test_coverage_reaches_target(env, regions):
+    assert regions.coverage >= 0.9
+    free = env.free_space(0.3)
+    union = shapely.union_all(regions.polygons())
+    assert regions.coverage == pytest.approx(union.intersection(free).area / free.area, rel=1e-9)
+
+
+def test_convex_pieces_partition_nonconvex_polygon():
+    poly = shapely.Polygon([[0, 0], [3, 0], [3, 1], [1, 1], [1, 3], [0, 3]])  # L
+    pieces = convex_pieces(poly)
+    assert 2 <= len(pieces) <= 4
+    assert sum(p.area for p in pieces) == pytest.approx(poly.area)
+    assert shapely.union_all(pieces).symmetric_difference(poly).area < 1e-12
+    for p in pieces:
+        assert p.area == pytest.approx(p.convex_hull.area)
+
+
+def test_seed_points_first_and_never_inside_obstacles(env):
+    # a seed point inside an obstacle must be skipped, a free one used
+    seeds = np.array([[2.5, 3.5], [4.0, 9.0]])
+    reg = compute_regions(env, 0.3, seed_points=seeds, coverage_target=0.05, max_regions=3)
+    assert len(reg) == 1
+    assert region_polygon(reg.A[0], reg.b[0]).covers(shapely.Point(4.0, 9.0))
+
+
+def test_deterministic_and_cached(env, tmp_path):
+    a = compute_regions(env, 0.2, coverage_target=0.7, cache_dir=tmp_path)
+    assert not a.from_cache
+    assert len(list(tmp_path.glob("*.npz"))) == 1
+    b = compute_regions(env, 0.2, coverage_target=0.7, cache_dir=tmp_path)
+    assert b.from_cache and len(a) == len(b) and b.coverage == a.coverage
+    c = compute_regions(env, 0.2, coverage_target=0.7)
+    assert len(c) == len(a)
+    for x, y, z in zip(a.A, b.A, c.A):
+        assert np.array_equal(x, y) and np.allclose(x, z)
+    # a different input is a different key
+    compute_regions(env, 0.2, coverage_target=0.6, cache_dir=tmp_path)
+    assert len(list(tmp_path.glob("*.npz"))) == 2
+
+
+def _random_footprints(rng, n):
+    """n random convex pentagons (points on a random ellipse) and poses inside the workspace."""
+    fps, poses = [], []
+    for _ in range(n):
+        ang = np.sort(rng.uniform(0, 2 * np.pi, 5))
+        ax = rng.uniform(0.05, 0.45, 2)
+        fps.append(np.column_stack([ax[0] * np.cos(ang), ax[1] * np.sin(ang)]))
+        poses.append([rng.uniform(0.3, 9.7), rng.uniform(0.3, 9.7), rng.uniform(-np.pi, np.pi)])
+    return fps, np.array(poses)
+
+
+def test_vertex_test_agrees_with_shapely(regions):
+    rng = np.random.default_rng(0)
+    polys = regions.polygons()
+    fps, poses = _random_footprints(rng, 400)
+    verts = np.stack([place_footprint(fp, p[None])[0] for fp, p in zip(fps, poses)])  # (N, 5, 2)
+    got = footprints_in_regions(regions, verts)
+    idx = region_indices_vertices(regions, verts)
+    truth = np.array([any(P.covers(shapely.Polygon(v)) for P in polys) for v in verts])
+    assert 0 < truth.sum() < len(truth)
+    assert np.array_equal(got, truth)
+    for v, i in zip(verts[:50], idx[:50]):
+        assert region_index_vertices(regions, v) == i
+        if i >= 0:
+            assert polys[i].covers(shapely.Polygon(v))
+
+
+def test_circle_test_is_more_conservative(regions):
+    rng = np.random.default_rng(1)
+    fps, poses = _random_footprints(rng, 400)
+    verts = np.stack([place_footprint(fp, p[None])[0] for fp, p in zip(fps, poses)])
+    radii = np.array([np.max(np.linalg.norm(fp, axis=1)) for fp in fps])  # circumradius
+    vert_ok = footprints_in_regions(regions, verts)
+    circ_ok = np.array([circles_in_regions(regions, p[None, :2], r)[0] for p, r in zip(poses, radii)])
+    assert not np.any(circ_ok & ~vert_ok)       # never inside when the vertex test says outside
+    assert np.sum(vert_ok & ~circ_ok) > 0       # and strictly more conservative somewhere
+    # exact check of the circle test on one region: disk inside its polygon
+    polys = regions.polygons()
+    for p, r, ok in zip(poses[:60], radii[:60], circ_ok[:60]):
+        disk_in = any(P.covers(shapely.Point(p[:2]).buffer(r * 0.999, quad_segs=16)) for P in polys)
+        if ok:
+            assert disk_in
+
+
+def test_circle_test_exact_on_a_box():
+    reg = Regions(A=(np.array([[1.0, 0], [-1, 0], [0, 1], [0, -1]]),),
+                  b=(np.array([1.0, 1, 1, 1]),), coverage=1.0, seconds=0.0, inflation=0.0)
+    c = np.array([[0.0, 0.0], [0.5, 0.0], [0.5 + 1e-6, 0.0], [0.5 + 1e-10, 0.0]])
+    assert circles_in_regions(reg, c, 0.5).tolist() == [True, True, False, True]
+    sq = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
+    assert footprints_in_regions(reg, (sq + [0.5, 0.0])[None]).tolist() == [True]
+    assert footprints_in_regions(reg, (sq + [0.5 + 1e-6, 0.0])[None]).tolist() == [False]
+    assert region_index_vertices(reg, sq * 10) == -1

@@ -1,0 +1,141 @@
+"""Every registered system: compiled derivatives against central finite differences."""
+
+import numpy as np
+import pytest
+
+from chddp_opt.hddp import HDDPOptions, relaxed_model
+from chddp_opt.objective import fixed_mode_model
+from chddp_opt.systems import available_systems, make_system
+from chddp_opt.systems.box_pushing import limit_surface_c
+
+
+def _split(model, row):
+    n, m, o = model.n, model.m, model.offsets
+    get = lambda k, size, shape: row[o[k]:o[k] + size].reshape(shape)
+    return dict(f=get("f", n, (n,)), fx=get("fx", n * n, (n, n)), fw=get("fw", n * m, (n, m)),
+                l=row[o["l"]], lx=get("lx", n, (n,)), lw=get("lw", m, (m,)), lxx=get("lxx", n * n, (n, n)),
+                lwx=get("lwx", m * n, (m, n)), lww=get("lww", m * m, (m, m)))
+
+
+def _eval(model, x, w, r):
+    return _split(model, np.asarray(model.diff(x, w, r)).ravel())
+
+
+def _fd_check(model, x, w, r, second=True, h=1e-6):
+    d = _eval(model, x, w, r)
+    n, m = len(x), len(w)
+    fx, fw = np.zeros((n, n)), np.zeros((n, m))
+    gx, gw = np.zeros(n), np.zeros(m)
+    lxx, lwx, lww = np.zeros((n, n)), np.zeros((m, n)), np.zeros((m, m))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = h
+        dp, dm = _eval(model, x + e, w, r), _eval(model, x - e, w, r)
+        fx[:, i] = (dp["f"] - dm["f"]) / (2 * h)
+        gx[i] = (dp["l"] - dm["l"]) / (2 * h)
+        lxx[:, i] = (dp["lx"] - dm["lx"]) / (2 * h)
+        lwx[:, i] = (dp["lw"] - dm["lw"]) / (2 * h)
+    for j in range(m):
+        e = np.zeros(m)
+        e[j] = h
+        dp, dm = _eval(model, x, w + e, r), _eval(model, x, w - e, r)
+        fw[:, j] = (dp["f"] - dm["f"]) / (2 * h)
+        gw[j] = (dp["l"] - dm["l"]) / (2 * h)
+        lww[:, j] = (dp["lw"] - dm["lw"]) / (2 * h)
+    tol = dict(rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(d["fx"], fx, **tol)
+    np.testing.assert_allclose(d["fw"], fw, **tol)
+    np.testing.assert_allclose(d["lx"], gx, **tol)
+    np.testing.assert_allclose(d["lw"], gw, **tol)
+    if second:
+        np.testing.assert_allclose(d["lxx"], lxx, **tol)
+        np.testing.assert_allclose(d["lwx"], lwx, **tol)
+        np.testing.assert_allclose(d["lww"], lww, **tol)
+
+
+def _random_point(system, rng):
+    x = rng.uniform(-2, 2, system.n)
+    lo, hi = np.max(system.lower, 0), np.min(system.upper, 0)
+    lo, hi = np.where(np.isfinite(lo), lo, -1.0), np.where(np.isfinite(hi), hi, 1.0)
+    u = lo + (hi - lo) * rng.uniform(0.1, 0.9, system.m)
+    return x, u
+
+
+@pytest.mark.parametrize("name", available_systems())
+def test_fixed_mode_derivatives_match_finite_differences(name):
+    system = make_system(name)
+    model = fixed_mode_model(system)
+    rng = np.random.default_rng(0)
+    for a in range(system.n_modes):
+        x, u = _random_point(system, rng)
+        p = np.eye(system.n_modes)[a]
+        goal = rng.uniform(-1, 1, system.n)
+        d = np.asarray(model.terminal_diff(x, np.concatenate([goal, np.full(system.n, 0.3)]))).ravel()
+        assert np.all(np.isfinite(d))
+        _fd_check(model, x, u, p)
+
+
+@pytest.mark.parametrize("name", available_systems())
+def test_relaxed_derivatives_match_finite_differences(name):
+    system = make_system(name)
+    opts = HDDPOptions()
+    model = relaxed_model(system, opts)
+    rng = np.random.default_rng(1)
+    n, na = system.n, system.n_modes
+    for _ in range(3):
+        x, u = _random_point(system, rng)
+        p = rng.dirichlet(np.ones(na))
+        p = np.where(np.abs(p - 1 / na) < 1e-3, p + 2e-3, p)  # away from the tent's peak
+        r = np.concatenate([rng.uniform(-1, 1, n), np.ones(n), [0.5]])
+        # the sparsity term is linearised by design: only first derivatives of l are exact
+        _fd_check(model, x, np.concatenate([u, p]), r, second=False)
+
+
+@pytest.mark.parametrize("name", available_systems())
+def test_relaxed_dynamics_are_the_mode_mixture(name):
+    system = make_system(name)
+    rng = np.random.default_rng(2)
+    x, u = _random_point(system, rng)
+    p = rng.dirichlet(np.ones(system.n_modes))
+    nxt = system.next_states(x[None], u[None])[0]
+    mixed = np.asarray(system._step_fn(x, u, p)).ravel()
+    np.testing.assert_allclose(mixed, p @ nxt, rtol=1e-12, atol=1e-12)
+
+
+def test_limit_surface_constant_of_a_square():
+    assert limit_surface_c(1.0, 1.0) == pytest.approx(0.3826, abs=5e-5)
+    assert limit_surface_c(0.5, 0.5) == pytest.approx(0.5 * 0.3826, abs=5e-5)
+
+
+def test_box_pushing_face_centre_is_a_dubins_car():
+    """At a face centre: forward speed v cos(phi), turn rate -d v sin(phi) / (c^2 + d^2) (SPEC 3.1)."""
+    s = make_system("box_pushing", dt=1e-4)
+    c, d = limit_surface_c(0.5, 0.5), 0.25
+    v, phi = 0.4, 0.5
+    for a in range(4):
+        x0 = np.array([0.0, 0.0, 0.3])
+        dx = (s.step(x0, np.array([v, phi]), a) - x0) / 1e-4
+        heading = 0.3 + a * np.pi / 2  # face a pushes along its inward normal n_a
+        np.testing.assert_allclose(dx[0] * np.cos(heading) + dx[1] * np.sin(heading), v * np.cos(phi), rtol=1e-3)
+        np.testing.assert_allclose(dx[2], -d * v * np.sin(phi) / (c**2 + d**2), rtol=1e-3)
+
+
+def test_unicycle_matches_crocoddyl_model():
+    crocoddyl = pytest.importorskip("crocoddyl")
+    m = crocoddyl.ActionModelUnicycle()
+    data = m.createData()
+    s = make_system("unicycle", dt=m.dt)
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        x, u = rng.normal(size=3), rng.normal(size=2)
+        m.calc(data, x, u)
+        np.testing.assert_allclose(s.step(x, u, 0), data.xnext, rtol=1e-12, atol=1e-14)
+
+
+def test_make_system_rejects_unknown_parameters():
+    with pytest.raises(ValueError, match="unknown parameter 'wheels'"):
+        make_system("box_pushing", {"wheels": 4})
+    with pytest.raises(ValueError, match="unknown system"):
+        make_system("hovercraft")
+    with pytest.raises(ValueError, match="width"):
+        make_system("box_pushing", {"width": -1.0})
