@@ -33,11 +33,11 @@ from .hddp import HDDPOptions, HDDPResult, reference_states, solve_hddp
 from .models import OCP, KnotModel, build_model
 from .objective import ObjectiveWeights, control_cost, goal_cost, one_hot
 from .problem import Problem
-from .regions import Regions, circles_in_regions, compute_regions, region_indices_vertices
+from .regions import Regions, compute_regions
 from .seeds import SeedPath, homotopy_paths, rrt_path
 from .systems import HybridSystem
 
-MAX_FACES = 32  # region faces passed to the penalty per knot (padded with inactive rows)
+MAX_FACES = 24  # region faces passed to the penalty per knot (padded with inactive rows)
 
 
 @dataclass(frozen=True)
@@ -191,24 +191,28 @@ def _footprint_vertices(system: HybridSystem, x: ca.SX) -> list[ca.SX]:
 
 @lru_cache(maxsize=32)
 def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeights()) -> KnotModel:
-    """Original objective plus ``w * sum_v sum_f max(0, A_f v - b_f)^2`` for the knot's region.
+    """Original objective plus ``w * sum_v sum_f max(0, A_f v - b_f)^2`` over two regions per knot.
 
-    Per-knot parameters: one-hot mode (N_a), region A (MAX_FACES x 2, row-major), b (MAX_FACES),
-    penalty weight w.
+    Knot t must lie in the region of the segment before it and of the segment after it, so that
+    consecutive knots share a convex region and the straight sweep between them stays in it.
+    Per-knot parameters: one-hot mode (N_a), two regions each as A (MAX_FACES x 2, row-major) and
+    b (MAX_FACES), penalty weight w.
     """
     n, m, na = system.n, system.m, system.n_modes
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
-    r = ca.SX.sym("r", na + 3 * MAX_FACES + 1)
+    F = MAX_FACES
+    r = ca.SX.sym("r", na + 6 * F + 1)
     p = r[:na]
-    A = ca.reshape(r[na:na + 2 * MAX_FACES], 2, MAX_FACES).T
-    b = r[na + 2 * MAX_FACES:na + 3 * MAX_FACES]
-    w = r[-1]
     penalty = 0
-    for v in _footprint_vertices(system, x):
-        penalty += ca.sumsqr(ca.fmax(ca.mtimes(A, v) - b, 0))
+    for j in range(2):
+        o = na + 3 * F * j
+        A = ca.reshape(r[o:o + 2 * F], 2, F).T
+        b = r[o + 2 * F:o + 3 * F]
+        for v in _footprint_vertices(system, x):
+            penalty += ca.sumsqr(ca.fmax(ca.mtimes(A, v) - b, 0))
     rT = ca.SX.sym("rT", 2 * n)
     return build_model(f"{system.name}_stage2", x, u, r, system.relaxed(x, u, p),
-                       {"control": control_cost(system, u, weights.control), "regions": w * penalty},
+                       {"control": control_cost(system, u, weights.control), "regions": r[-1] * penalty},
                        rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], weights.goal)})
 
 
@@ -229,6 +233,11 @@ def _region_params(regions: Regions, assign: np.ndarray, margin: float = 0.0) ->
     return rows
 
 
+def _membership(regions: Regions, verts: np.ndarray, tol: float = 1e-9) -> np.ndarray:
+    """verts (N, k, 2) -> (N, R) bool: all k vertices of row n inside region r."""
+    return np.stack([np.all(verts @ A.T <= b + tol, axis=(1, 2)) for A, b in zip(regions.A, regions.b)], axis=1)
+
+
 def _nearest_regions(regions: Regions, points: np.ndarray) -> np.ndarray:
     """Per point (N, 2): index of the region with the smallest worst-face violation."""
     viol = np.stack([np.max((points @ A.T - b) / np.linalg.norm(A, axis=1), axis=1)
@@ -237,26 +246,43 @@ def _nearest_regions(regions: Regions, points: np.ndarray) -> np.ndarray:
 
 
 class _Checker:
-    """Region test plus exact collision check of a trajectory; records accepted iterates."""
+    """Region test plus the exact collision check of a trajectory.
+
+    Region test: every pair of consecutive knots has its footprints (all vertices, or the
+    circumradius disc) inside one common region, so the sweep between them stays in that region.
+    """
 
     def __init__(self, system: HybridSystem, env: Environment, regions: Regions, test: str):
         self.system, self.env, self.regions, self.test = system, env, regions, test
 
-    def in_regions(self, xs: np.ndarray) -> np.ndarray:
+    def membership(self, xs: np.ndarray) -> np.ndarray:
+        """(N, R) bool for states xs (N, n)."""
         poses = self.system.config(xs)
         if self.test == "circle":
-            return circles_in_regions(self.regions, poses[:, :2], self.system.circumradius)
-        return region_indices_vertices(self.regions, place_footprint(self.system.footprint, poses)) >= 0
+            c, rad = poses[:, :2], self.system.circumradius
+            return np.stack([np.all(c @ A.T <= b - rad * np.linalg.norm(A, axis=1) + 1e-9, axis=1)
+                             for A, b in zip(self.regions.A, self.regions.b)], axis=1)
+        return _membership(self.regions, place_footprint(self.system.footprint, poses))
 
-    def region_of(self, xs: np.ndarray) -> np.ndarray:
-        verts = place_footprint(self.system.footprint, self.system.config(xs))
-        return region_indices_vertices(self.regions, verts)
+    def segment_regions(self, xs: np.ndarray) -> np.ndarray:
+        """(T,) a region shared by knots t and t+1 (the one the next segment also uses where
+        possible, to limit transitions), or -1."""
+        M = self.membership(xs)
+        both = M[:-1] & M[1:]
+        out = np.where(both.any(axis=1), np.argmax(both, axis=1), -1)
+        for t in range(len(out) - 2, -1, -1):  # prefer keeping the next segment's region
+            if out[t + 1] >= 0 and both[t, out[t + 1]]:
+                out[t] = out[t + 1]
+        return out
+
+    def in_regions(self, xs: np.ndarray) -> bool:
+        return bool(np.all(self.segment_regions(xs) >= 0))
 
     def exact(self, xs: np.ndarray) -> CollisionReport:
         return check_trajectory(self.env, self.system.footprint, self.system.config(xs))
 
     def ok(self, xs: np.ndarray) -> bool:
-        return bool(np.all(self.in_regions(xs))) and self.exact(xs).collision_free
+        return self.in_regions(xs) and self.exact(xs).collision_free
 
 
 def stage2(system: HybridSystem, problem: Problem, checker: _Checker, stage1: HDDPResult,
@@ -272,8 +298,10 @@ def stage2(system: HybridSystem, problem: Problem, checker: _Checker, stage1: HD
     lower, upper = system.lower[modes].copy(), system.upper[modes].copy()
     P = one_hot(modes, system.n_modes)
 
-    def ocp_for(assign, weight, margin=0.0):
-        params = np.hstack([P, _region_params(checker.regions, assign, margin), np.full((T, 1), weight)])
+    def ocp_for(seg, weight, margin=0.0):
+        before = np.concatenate([seg[:1], seg[:-1]])  # knot t: segments t-1 and t
+        params = np.hstack([P, _region_params(checker.regions, before, margin),
+                            _region_params(checker.regions, seg, margin), np.full((T, 1), weight)])
         return OCP(model, x0, params, goal_params, lower, upper)
 
     us = stage1.us
@@ -281,19 +309,19 @@ def stage2(system: HybridSystem, problem: Problem, checker: _Checker, stage1: HD
     note = ""
     if not checker.ok(xs):
         # restoration: pull the footprints into regions assigned along the seed path
-        assign = checker.region_of(xs[:-1])
-        missing = assign < 0
-        assign[missing] = _nearest_regions(checker.regions, ref[:-1, :2][missing][:, :2]) if missing.any() else []
+        seg = checker.segment_regions(xs)
+        missing = seg < 0
+        if missing.any():
+            seg[missing] = _nearest_regions(checker.regions, ref[1:, :2][missing])
         for weight in (options.region_weight, options.region_weight * 30):
-            res = solve_ddp(ocp_for(assign, weight, margin=0.02), us, replace(options.stage2, max_iter=80))
+            res = solve_ddp(ocp_for(seg, weight, margin=0.02), us, replace(options.stage2, max_iter=80))
             us, xs = res.ws, res.xs
             if checker.ok(xs):
                 break
         if not checker.ok(xs):
             return None, (), "restoration failed: stage-1 trajectory could not be made collision free"
         note = "restored"
-    assign = checker.region_of(xs[:-1])
-    assign[assign < 0] = _nearest_regions(checker.regions, system.config(xs[:-1])[assign < 0][:, :2])
+    seg = checker.segment_regions(xs)
     iterates = [xs]
 
     def accept(xn, wn):
@@ -302,7 +330,7 @@ def stage2(system: HybridSystem, problem: Problem, checker: _Checker, stage1: HD
             return True
         return False
 
-    res = solve_ddp(ocp_for(assign, options.region_weight), us, options.stage2, accept=accept)
+    res = solve_ddp(ocp_for(seg, options.region_weight), us, options.stage2, accept=accept)
     return res, tuple(iterates), note
 
 

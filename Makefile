@@ -1,0 +1,30 @@
+# Two commands do all the set-up: `make demo` (main job) and `make test` (test suite).
+PYTHON ?= python3
+VENV ?= .venv
+PY := $(VENV)/bin/python
+
+.PHONY: install demo test test-all bench clean
+
+$(VENV)/.installed: pyproject.toml
+	$(PYTHON) -m venv $(VENV)
+	$(PY) -m pip install -q --upgrade pip
+	$(PY) -m pip install -q -e ".[test]"
+	touch $@
+
+install: $(VENV)/.installed
+
+demo: install  ## solve a shipped cluttered box-pushing problem and write its figures to out/demo
+	$(VENV)/bin/chddp solve problems/box_medium.yaml --out out/demo --plot --animate
+
+test: install  ## the default test run (long studies excluded: see test-all)
+	$(PY) -m pytest -q
+
+test-all: install
+	$(PY) -m pytest -q -m ""
+
+bench: install
+	$(VENV)/bin/chddp bench speed
+	$(VENV)/bin/chddp bench pipeline
+
+clean:
+	rm -rf $(VENV) out .pytest_cache

@@ -1,0 +1,339 @@
+"""The ``chddp solve`` command (SPEC 7): exit codes, one-line errors, result.json and figures.
+
+Every check of a solved run is made against independent truth: the trajectory in result.json is
+re-simulated with ``system.rollout``, checked with the exact collision check, and its controls are
+compared with the mode's bounds.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from PIL import Image
+
+from chddp_opt.cli import main
+from chddp_opt.environment import check_trajectory
+from chddp_opt.objective import evaluate
+from chddp_opt.problem import load_problem
+
+ROOT = Path(__file__).resolve().parents[1]
+PROBLEMS = ROOT / "problems"
+BOX_EASY = PROBLEMS / "box_easy.yaml"
+
+TOP_FIELDS = ("problem", "method", "seed", "status", "success", "cost", "cost_terms", "reached_goal",
+              "goal_error", "collision_free", "min_clearance", "mode_switches", "horizon", "dt",
+              "timings", "iterations", "trajectory")
+TIMING_FIELDS = ("regions", "seed", "stage1", "stage2", "total")
+
+
+def _strict_json(path: Path) -> dict:
+    """Load JSON rejecting NaN/Infinity literals (not JSON; other tools choke on them)."""
+    def bad(c):
+        raise ValueError(f"non-JSON constant {c} in {path}")
+    return json.loads(path.read_text(), parse_constant=bad)
+
+
+def _cli(argv: list[str], capsys) -> tuple[int, str, str]:
+    """Run ``chddp`` in-process; argparse errors raise SystemExit, turn them into a code."""
+    try:
+        rc = main([str(a) for a in argv])
+    except SystemExit as e:  # argparse
+        rc = e.code if isinstance(e.code, int) else 1
+    cap = capsys.readouterr()
+    return rc, cap.out, cap.err
+
+
+def _chddp_command() -> list[str]:
+    exe = Path(sys.executable).parent / "chddp"
+    return [str(exe)] if exe.exists() else [sys.executable, "-m", "chddp_opt.cli"]
+
+
+# ------------------------------------------------------------------------------------------
+# a solved run: result.json, figures, independent re-check of the trajectory
+# ------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def subprocess_run(tmp_path_factory):
+    """``chddp solve problems/box_easy.yaml --out DIR --plot --animate`` as a real subprocess."""
+    out = tmp_path_factory.mktemp("cli_box_easy")
+    proc = subprocess.run(_chddp_command() + ["solve", str(BOX_EASY), "--out", str(out), "--plot",
+                                              "--animate"],
+                          capture_output=True, text=True, timeout=300, cwd=str(ROOT))
+    return proc, out
+
+
+@pytest.fixture(scope="module")
+def inprocess_run(tmp_path_factory):
+    """``chddp_opt.cli.main`` on a Dubins problem with a non-default seed (fast)."""
+    out = tmp_path_factory.mktemp("cli_dubins")
+    mp = pytest.MonkeyPatch()
+    import io
+    o, e = io.StringIO(), io.StringIO()
+    mp.setattr(sys, "stdout", o)
+    mp.setattr(sys, "stderr", e)
+    try:
+        rc = main(["solve", str(PROBLEMS / "dubins_parking.yaml"), "--seed", "3", "--out", str(out),
+                   "--plot", "--animate"])
+    finally:
+        mp.undo()
+    return rc, o.getvalue(), e.getvalue(), out, PROBLEMS / "dubins_parking.yaml", 3
+
+
+def test_subprocess_solve_exit_0(subprocess_run):
+    proc, out = subprocess_run
+    assert proc.returncode == 0, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert (out / "result.json").is_file()
+    assert "solved" in proc.stdout
+
+
+def test_inprocess_solve_exit_0(inprocess_run):
+    rc, stdout, stderr, out, _, _ = inprocess_run
+    assert rc == 0, stderr
+    assert "Traceback" not in stderr
+    assert "dubins_parking" in stdout
+
+
+@pytest.fixture(params=["subprocess_run", "inprocess_run"])
+def run_record(request):
+    """(result.json as dict, out dir, problem path, seed) for each solved run."""
+    r = request.getfixturevalue(request.param)
+    if request.param == "subprocess_run":
+        proc, out = r
+        assert proc.returncode == 0, proc.stderr
+        return _strict_json(out / "result.json"), out, BOX_EASY, 0
+    rc, _, stderr, out, path, seed = r
+    assert rc == 0, stderr
+    return _strict_json(out / "result.json"), out, path, seed
+
+
+def test_result_json_has_every_spec_field(run_record):
+    rec, _, path, seed = run_record
+    problem = load_problem(path)
+    missing = [f for f in TOP_FIELDS if f not in rec]
+    assert not missing, f"result.json lacks {missing}"
+    assert rec["problem"] == problem.name
+    assert rec["method"] == "chddp"
+    assert rec["seed"] == seed
+    assert rec["status"] == "solved"
+    assert rec["success"] is True and rec["reached_goal"] is True and rec["collision_free"] is True
+    assert isinstance(rec["cost"], float) and math.isfinite(rec["cost"])
+    assert isinstance(rec["cost_terms"], dict) and rec["cost_terms"]
+    assert all(isinstance(v, float) for v in rec["cost_terms"].values())
+    assert rec["cost"] == pytest.approx(sum(rec["cost_terms"].values()), rel=1e-9, abs=1e-9)
+    assert len(rec["goal_error"]) == problem.n
+    assert isinstance(rec["min_clearance"], float) and rec["min_clearance"] > 0
+    assert isinstance(rec["mode_switches"], int) and not isinstance(rec["mode_switches"], bool)
+    assert isinstance(rec["horizon"], int) and rec["horizon"] > 0
+    assert rec["dt"] == pytest.approx(problem.dt)
+    assert set(TIMING_FIELDS) <= set(rec["timings"])
+    t = rec["timings"]
+    assert all(isinstance(t[k], (int, float)) and t[k] >= 0 for k in TIMING_FIELDS)
+    assert t["total"] >= max(t[k] for k in TIMING_FIELDS if k != "total") - 1e-6
+    assert t["total"] >= sum(t[k] for k in TIMING_FIELDS if k != "total") - 1e-3
+    assert set(rec["iterations"]) >= {"stage1", "stage2"}
+    assert all(isinstance(rec["iterations"][k], int) and rec["iterations"][k] >= 0
+               for k in ("stage1", "stage2"))
+    traj = rec["trajectory"]
+    T = rec["horizon"]
+    if problem.horizon is not None:
+        assert T == problem.horizon
+    assert len(traj["x"]) == T + 1 and all(len(r) == problem.n for r in traj["x"])
+    assert len(traj["u"]) == T
+    assert len(traj["mode"]) == T and all(isinstance(a, int) for a in traj["mode"])
+
+
+def test_result_trajectory_resimulates_and_is_collision_free(run_record):
+    rec, _, path, _ = run_record
+    problem = load_problem(path)
+    system = problem.make_system()
+    xs = np.array(rec["trajectory"]["x"], float)
+    us = np.array(rec["trajectory"]["u"], float).reshape(len(xs) - 1, system.m)
+    modes = np.array(rec["trajectory"]["mode"], int)
+
+    # the states are the rollout of the controls under the modes, from the start
+    np.testing.assert_allclose(xs[0], problem.start, atol=1e-9)
+    np.testing.assert_allclose(system.rollout(problem.start, us, modes), xs, atol=1e-6)
+
+    # exact collision check, recomputed
+    rep = check_trajectory(problem.environment(), system.footprint, system.config(xs))
+    assert rep.collision_free, f"collides at pose {rep.first_collision}"
+    assert rec["min_clearance"] == pytest.approx(rep.min_clearance, abs=1e-6)
+
+    # modes valid, controls within the mode's bounds
+    assert np.all((modes >= 0) & (modes < system.n_modes))
+    assert np.all(us >= system.lower[modes] - 1e-9), "control below its mode's lower bound"
+    assert np.all(us <= system.upper[modes] + 1e-9), "control above its mode's upper bound"
+    assert rec["mode_switches"] == int(np.count_nonzero(np.diff(modes)))
+
+    # goal reached within tolerance, recomputed (angles wrapped)
+    err = np.abs(xs[-1] - problem.goal)
+    for i in system.angle_indices:
+        err[i] = abs((xs[-1, i] - problem.goal[i] + np.pi) % (2 * np.pi) - np.pi)
+    assert np.all(err <= problem.goal_tolerance + 1e-9), f"goal error {err}"
+    np.testing.assert_allclose(rec["goal_error"], err, atol=1e-6)
+
+    # the reported cost is the original objective of these controls
+    cost, terms = evaluate(system, problem.start, problem.goal, problem.goal_tolerance, us, modes)
+    assert rec["cost"] == pytest.approx(cost, rel=1e-6, abs=1e-6)
+    for k, v in terms.items():
+        assert rec["cost_terms"][k] == pytest.approx(v, rel=1e-6, abs=1e-6)
+
+
+def test_figures_are_valid_images(run_record):
+    _, out, _, _ = run_record
+    png, gif = out / "solution.png", out / "solution.gif"
+    assert png.is_file() and png.stat().st_size > 0
+    assert gif.is_file() and gif.stat().st_size > 0
+    with Image.open(png) as im:
+        im.verify()
+    with Image.open(png) as im:
+        assert im.format == "PNG" and im.size[0] > 100 and im.size[1] > 100
+        pixels = np.asarray(im.convert("RGB")).reshape(-1, 3)
+        assert len(np.unique(pixels, axis=0)) > 3  # not a blank canvas
+    with Image.open(gif) as im:
+        assert im.format == "GIF"
+        assert getattr(im, "n_frames", 1) > 1
+        im.seek(im.n_frames - 1)  # every frame decodes
+        im.load()
+
+
+def test_no_temporary_files_left(run_record):
+    _, out, _, _ = run_record
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["result.json", "solution.gif", "solution.png"], names
+
+
+# ------------------------------------------------------------------------------------------
+# bad input: exit 2, one line naming the field, no traceback, no result.json
+# ------------------------------------------------------------------------------------------
+
+def _base() -> dict:
+    return yaml.safe_load(BOX_EASY.read_text())
+
+
+def _with(**changes) -> dict:
+    d = _base()
+    for k, v in changes.items():
+        if v is _DROP:
+            del d[k]
+        else:
+            d[k] = v
+    return d
+
+
+_DROP = object()
+
+# (id, file text or mapping or None for "no file", extra argv, text the error must mention)
+BAD_INPUTS = [
+    ("malformed_yaml", "system: box_pushing\nworkspace: [[0, 0], [10, 10]\nstart: [1, 1, 0]\n", [],
+     "{path}"),
+    ("list_not_mapping", "- system\n- box_pushing\n", [], "mapping"),
+    ("empty_file", "", [], "mapping"),
+    ("unknown_system", _with(system="rocket"), [], "system"),
+    ("wrong_state_length", _with(start=[1.5, 1.5]), [], "start"),
+    ("nan_in_start", _with(start=[float("nan"), 1.5, 0.0]), [], "start"),
+    ("nan_in_goal_tolerance", _with(goal_tolerance=[0.1, float("nan"), 0.2]), [], "goal_tolerance"),
+    ("nan_dt", _with(dt=float("nan")), [], "dt"),
+    ("start_in_obstacle", _with(start=[3.5, 3.0, 0.0]), [], "start"),
+    ("goal_outside_workspace", _with(goal=[11.0, 5.0, 0.0]), [], "goal"),
+    ("self_intersecting_polygon", _with(obstacles=[[[3, 3], [4, 4], [4, 3], [3, 4]]]), [],
+     "obstacles[0]"),
+    ("missing_workspace", _with(workspace=_DROP), [], "workspace"),
+    ("dt_zero", _with(dt=0), [], "dt"),
+    ("dt_negative", _with(dt=-0.1), [], "dt"),
+    ("horizon_zero", _with(horizon=0), [], "horizon"),
+    ("horizon_negative", _with(horizon=-5), [], "horizon"),
+    ("nonexistent_file", None, [], "{path}"),
+    ("unknown_method", _with(), ["--method", "fastest"], "--method"),
+]
+
+
+def _write_problem(tmp_path: Path, content) -> Path:
+    path = tmp_path / "problem.yaml"
+    if content is None:
+        return tmp_path / "does_not_exist.yaml"
+    if isinstance(content, str):
+        path.write_text(content)
+    else:
+        path.write_text(yaml.safe_dump(content, sort_keys=False))
+    return path
+
+
+@pytest.mark.parametrize("content, extra, mention", [b[1:] for b in BAD_INPUTS],
+                         ids=[b[0] for b in BAD_INPUTS])
+def test_bad_input_exit_2_one_line(tmp_path, capsys, content, extra, mention):
+    path = _write_problem(tmp_path, content)
+    out = tmp_path / "out"
+    rc, _, err = _cli(["solve", path, "--out", out, "--plot", "--animate", *extra], capsys)
+    assert rc == 2, f"exit {rc}, stderr {err!r}"
+    assert "Traceback" not in err
+    lines = err.strip("\n").split("\n")
+    assert len(lines) == 1 and lines[0].strip(), f"stderr is not one line: {err!r}"
+    assert mention.format(path=path) in lines[0], f"{lines[0]!r} does not name {mention!r}"
+    assert not (out / "result.json").exists()
+    assert not out.exists() or not any(out.iterdir()), f"files written: {list(out.iterdir())}"
+
+
+@pytest.mark.parametrize("case", ["start_in_obstacle", "malformed_yaml", "unknown_method"])
+def test_bad_input_keeps_existing_result_json(tmp_path, capsys, case):
+    content, extra, _ = next(b[1:] for b in BAD_INPUTS if b[0] == case)
+    path = _write_problem(tmp_path, content)
+    out = tmp_path / "out"
+    out.mkdir()
+    old = json.dumps({"problem": "previous", "success": True, "cost": 1.0}, indent=1)
+    (out / "result.json").write_text(old)
+    rc, _, err = _cli(["solve", path, "--out", out, *extra], capsys)
+    assert rc == 2, err
+    assert (out / "result.json").read_text() == old
+    assert sorted(p.name for p in out.iterdir()) == ["result.json"]
+
+
+def test_subprocess_bad_input_exit_2_no_traceback(tmp_path):
+    """The installed command, not only main(): a real process exits 2 with one line."""
+    path = _write_problem(tmp_path, _with(horizon=0))
+    proc = subprocess.run(_chddp_command() + ["solve", str(path), "--out", str(tmp_path / "out")],
+                          capture_output=True, text=True, timeout=120, cwd=str(ROOT))
+    assert proc.returncode == 2, proc.stderr
+    assert "Traceback" not in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and "horizon" in proc.stderr
+    assert not (tmp_path / "out" / "result.json").exists()
+
+
+# ------------------------------------------------------------------------------------------
+# no solution: exit 1 with a one-line reason
+# ------------------------------------------------------------------------------------------
+
+def _enclosed_goal() -> dict:
+    """box_easy with the goal (7, 6.5) inside a closed ring of four 0.2 m walls."""
+    return _with(obstacles=[
+        [[6.0, 5.5], [8.0, 5.5], [8.0, 5.7], [6.0, 5.7]],   # bottom
+        [[6.0, 7.3], [8.0, 7.3], [8.0, 7.5], [6.0, 7.5]],   # top
+        [[6.0, 5.5], [6.2, 5.5], [6.2, 7.5], [6.0, 7.5]],   # left
+        [[7.8, 5.5], [8.0, 5.5], [8.0, 7.5], [7.8, 7.5]],   # right
+    ])
+
+
+def test_enclosed_goal_exit_1_one_line(tmp_path, capsys):
+    path = _write_problem(tmp_path, _enclosed_goal())
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "result.json").write_text('{"problem": "previous"}')
+    rc, _, err = _cli(["solve", path, "--out", out, "--plot", "--animate"], capsys)
+    assert rc == 1, f"exit {rc}, stderr {err!r}"
+    assert "Traceback" not in err
+    lines = err.strip("\n").split("\n")
+    assert len(lines) == 1 and len(lines[0].strip()) > 10, f"stderr is not a one-line reason: {err!r}"
+    # with --out the record of the failure is written (strict JSON: NaN becomes null)
+    rec = _strict_json(out / "result.json")
+    assert rec["problem"] == "box_easy"
+    assert rec["success"] is False and rec["status"] != "solved"
+    assert rec["reached_goal"] is False
+    assert not [p for p in out.iterdir() if p.name.startswith(".")], "temporary file left"
