@@ -31,7 +31,7 @@ from .ddp import DDPOptions, DDPResult, solve_ddp
 from .environment import CollisionReport, Environment, check_trajectory, place_footprint
 from .hddp import HDDPOptions, HDDPResult, reference_states, solve_hddp
 from .models import OCP, KnotModel, build_model
-from .objective import ObjectiveWeights, control_cost, goal_cost, one_hot
+from .objective import ObjectiveWeights, control_cost, evaluate, goal_cost, one_hot
 from .problem import Problem
 from .regions import Regions, compute_regions
 from .seeds import SeedPath, homotopy_paths, rrt_path
@@ -91,6 +91,7 @@ class Candidate:
     goal_error: np.ndarray
     stage2_iterates: tuple = field(repr=False, default=())
     note: str = ""
+    origin: str = "stage 2"  # which stage's trajectory this candidate returns
 
     @property
     def success(self) -> bool:
@@ -149,7 +150,7 @@ class Result:
                                       seed_length=round(c.seed_path.length, 4), cost=_num(c.cost),
                                       success=c.success, collision_free=c.collision.collision_free,
                                       reached_goal=c.reached_goal, mode_switches=_switches(c.modes),
-                                      note=c.note)
+                                      origin=c.origin, note=c.note)
                                  for c in self.candidates]
         out.update(self.extra)
         return out
@@ -409,18 +410,21 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions(), method: str 
         t = time.perf_counter()
         res, iterates, note = stage2(system, problem, checker, h, ref, options)
         timings["stage2"] += time.perf_counter() - t
-        if res is None:
-            xs, us = h.xs, h.us
-        else:
-            xs, us = res.xs, res.ws
-        xs = system.rollout(start, us, h.modes)  # the true fixed-mode trajectory
-        from .objective import evaluate
-        cost, terms = evaluate(system, start, goal, problem.goal_tolerance, us, h.modes, options.weights)
-        err = goal_error(system, xs[-1], goal)
-        candidates.append(Candidate(seed_path=sp, stage1=h, stage2=res, xs=xs, us=us, modes=h.modes,
-                                    cost=cost, cost_terms=terms, collision=checker.exact(xs),
-                                    reached_goal=bool(np.all(err <= problem.goal_tolerance + 1e-9)),
-                                    goal_error=err, stage2_iterates=iterates, note=note))
+        options_ = [(h.us, "stage 1")] + ([] if res is None else [(res.ws, "stage 2")])
+        best_here = None
+        for us, origin in options_:
+            xs = system.rollout(start, us, h.modes)  # the true fixed-mode trajectory
+            cost, terms = evaluate(system, start, goal, problem.goal_tolerance, us, h.modes, options.weights)
+            err = goal_error(system, xs[-1], goal)
+            c = Candidate(seed_path=sp, stage1=h, stage2=res, xs=xs, us=us, modes=h.modes, cost=cost,
+                          cost_terms=terms, collision=checker.exact(xs),
+                          reached_goal=bool(np.all(err <= problem.goal_tolerance + 1e-9)), goal_error=err,
+                          stage2_iterates=iterates, note=note, origin=origin)
+            # the stage-1 trajectory is kept only when it is a valid solution and cheaper (restoration
+            # into the regions can cost more than it saves)
+            if best_here is None or (c.success and (not best_here.success or c.cost < best_here.cost)):
+                best_here = c
+        candidates.append(best_here)
     ok = [c for c in candidates if c.success]
     best = min(ok or candidates, key=lambda c: (not c.collision.collision_free, not c.reached_goal, c.cost))
     timings["total"] = time.perf_counter() - t_start
@@ -438,7 +442,7 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions(), method: str 
                   iterations=dict(stage1=best.stage1.iterations,
                                   stage2=0 if best.stage2 is None else best.stage2.iterations),
                   xs=best.xs, us=best.us, modes=best.modes,
-                  K=None if best.stage2 is None else best.stage2.K, reason=reason,
+                  K=None if best.stage2 is None or best.origin != "stage 2" else best.stage2.K, reason=reason,
                   candidates=tuple(candidates), regions=regions, seed_paths=tuple(seeds))
 
 

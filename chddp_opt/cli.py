@@ -50,7 +50,8 @@ def write_json_atomic(path: Path, data: dict) -> None:
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".result.", suffix=".json")
     try:
         with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1)
+            json.dump(data, f, indent=1, allow_nan=False)
+        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -69,6 +70,9 @@ def _solve(args) -> int:
     except OSError as e:
         print(f"chddp: {args.problem}: {e.strerror or e}", file=sys.stderr)
         return 2
+    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
+        print(f"chddp: --out: {args.out} exists and is not a folder", file=sys.stderr)
+        return 2
     if args.method != "chddp":
         print(f"chddp: method {args.method!r} is not available in this version (use chddp)", file=sys.stderr)
         return 2
@@ -81,11 +85,15 @@ def _solve(args) -> int:
         print(result)
     if args.out:
         out = Path(args.out)
-        write_json_atomic(out / "result.json", result.to_json())
-        if args.plot and len(result.xs):
-            _plot(problem, result, out)
-        if args.animate and len(result.xs):
-            _animate(problem, result, out)
+        try:
+            write_json_atomic(out / "result.json", result.to_json())
+            if args.plot and len(result.xs):
+                _plot(problem, result, out)
+            if args.animate and len(result.xs):
+                _animate(problem, result, out)
+        except OSError as e:
+            print(f"chddp: --out: cannot write to {out}: {e.strerror or e}", file=sys.stderr)
+            return 2
     if not result.success:
         print(f"chddp: no solution: {result.reason or result.status}", file=sys.stderr)
         return 1

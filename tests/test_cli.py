@@ -337,3 +337,16 @@ def test_enclosed_goal_exit_1_one_line(tmp_path, capsys):
     assert rec["success"] is False and rec["status"] != "solved"
     assert rec["reached_goal"] is False
     assert not [p for p in out.iterdir() if p.name.startswith(".")], "temporary file left"
+
+
+def test_out_is_a_file_is_bad_input(tmp_path, capsys):
+    not_a_dir = tmp_path / "out"
+    not_a_dir.write_text("keep me")
+    try:
+        rc, _, err = _cli(["solve", PROBLEMS / "dubins_parking.yaml", "--out", not_a_dir, "--quiet"],
+                          capsys)
+    except Exception as e:  # noqa: BLE001 - the command must not raise
+        pytest.fail(f"main() raised {type(e).__name__}: {e}")
+    assert rc == 2, f"exit {rc}, stderr {err!r}"
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not_a_dir.read_text() == "keep me"

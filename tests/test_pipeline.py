@@ -1,0 +1,299 @@
+"""The whole CHDDP pipeline, ``solve(problem) -> Result`` (SPEC 2), checked against independent truth.
+
+Every claim the result makes (collision free, goal reached, controls feasible, trajectory = rollout
+of the controls, cost = original objective) is recomputed here with ``system.rollout``, the exact
+collision check ``check_trajectory``, the control bounds and ``objective.evaluate``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chddp_opt import chddp as chddp_mod
+from chddp_opt.chddp import SolveOptions, solve
+from chddp_opt.environment import check_trajectory, place_footprint
+from chddp_opt.objective import evaluate
+from chddp_opt.problem import Problem, load_problem, random_problem
+from chddp_opt.regions import circles_in_regions, footprints_in_regions
+
+PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
+SHIPPED = sorted(PROBLEMS.glob("*.yaml"))
+BOX = [p for p in SHIPPED if load_problem(p).system == "box_pushing"]
+
+
+# ------------------------------------------------------------------------------------------
+# fixtures: one IRIS cache and one solve per shipped problem for the whole module
+# ------------------------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def iris_cache(tmp_path_factory) -> str:
+    return str(tmp_path_factory.mktemp("iris_cache"))
+
+
+@pytest.fixture(scope="module")
+def solved(iris_cache):
+    """``solved(path, region_test="vertices") -> (problem, result)``, each solved once."""
+    cache: dict = {}
+
+    def get(path: Path, region_test: str = "vertices"):
+        key = (Path(path).stem, region_test)
+        if key not in cache:
+            problem = load_problem(path)
+            cache[key] = problem, solve(problem, SolveOptions(cache_dir=iris_cache, region_test=region_test))
+        return cache[key]
+
+    return get
+
+
+# ------------------------------------------------------------------------------------------
+# independent checks
+# ------------------------------------------------------------------------------------------
+
+def _goal_error(system, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    e = np.abs(np.asarray(x, float) - goal)
+    for i in system.angle_indices:
+        e[i] = abs((x[i] - goal[i] + np.pi) % (2 * np.pi) - np.pi)
+    return e
+
+
+def _check_solution(problem: Problem, result) -> None:
+    """Assert that ``result`` is a true solution of ``problem``, recomputing everything."""
+    system = problem.make_system()
+    xs, us, modes = np.asarray(result.xs), np.asarray(result.us), np.asarray(result.modes)
+    assert result.success, f"{problem.name}: {result.status} ({result.reason})"
+    T = len(us)
+    assert xs.shape == (T + 1, system.n) and modes.shape == (T,) and T == result.horizon
+    if problem.horizon is not None:
+        assert T == problem.horizon
+
+    # the trajectory is the rollout of the controls under the modes
+    np.testing.assert_allclose(xs[0], problem.start, atol=1e-12)
+    np.testing.assert_allclose(system.rollout(problem.start, us, modes), xs, atol=1e-8)
+
+    # exact collision check, recomputed
+    rep = check_trajectory(problem.environment(), system.footprint, system.config(xs))
+    assert rep.collision_free, f"{problem.name}: collides at pose {rep.first_collision}"
+    assert result.collision_free
+    assert result.min_clearance == pytest.approx(rep.min_clearance, abs=1e-9)
+
+    # goal within tolerance, recomputed
+    err = _goal_error(system, xs[-1], problem.goal)
+    assert np.all(err <= problem.goal_tolerance + 1e-9), f"{problem.name}: goal error {err}"
+    assert result.reached_goal
+    np.testing.assert_allclose(result.goal_error, err, atol=1e-9)
+
+    # modes valid, controls inside their mode's box
+    assert np.issubdtype(modes.dtype, np.integer) or np.all(modes == np.round(modes))
+    assert np.all((modes >= 0) & (modes < system.n_modes))
+    assert np.all(us >= system.lower[modes.astype(int)] - 1e-9), f"{problem.name}: control below bound"
+    assert np.all(us <= system.upper[modes.astype(int)] + 1e-9), f"{problem.name}: control above bound"
+    assert result.mode_switches == int(np.count_nonzero(np.diff(modes)))
+
+    # the reported cost is the original objective of these controls
+    cost, terms = evaluate(system, problem.start, problem.goal, problem.goal_tolerance, us, modes)
+    assert result.cost == pytest.approx(cost, rel=1e-9, abs=1e-9)
+    assert set(result.cost_terms) == set(terms)
+
+
+# ------------------------------------------------------------------------------------------
+# (a) every shipped problem is solved
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("path", SHIPPED, ids=[p.stem for p in SHIPPED])
+def test_shipped_problem_solved(solved, path):
+    problem, result = solved(path)
+    _check_solution(problem, result)
+    # the chosen trajectory is the cheapest successful candidate
+    ok = [c for c in result.candidates if c.success]
+    assert ok and result.cost == pytest.approx(min(c.cost for c in ok), rel=1e-12)
+    # every candidate's own claims hold too (the exact check of its trajectory)
+    system = problem.make_system()
+    for c in result.candidates:
+        rep = check_trajectory(problem.environment(), system.footprint, system.config(c.xs))
+        assert c.collision.collision_free == rep.collision_free
+
+
+# ------------------------------------------------------------------------------------------
+# (b) stage 2: never worse than its start, every accepted iterate collision free
+# ------------------------------------------------------------------------------------------
+
+STAGE2_PROBLEMS = [PROBLEMS / "box_easy.yaml", PROBLEMS / "box_medium.yaml"]
+
+
+@pytest.fixture(scope="module")
+def stage2_records(iris_cache):
+    """Solve with ``solve_ddp`` wrapped so that the stage-2 run's initial controls and every
+    accepted trial (xs, ws) are recorded: {name: (problem, result, [records per stage-2 run])}."""
+    out = {}
+    real = chddp_mod.solve_ddp
+    for path in STAGE2_PROBLEMS:
+        runs: list[dict] = []
+
+        def spy(ocp, ws_init, options=None, accept=None, _runs=runs):
+            if accept is None:  # restoration runs are not stage 2
+                return real(ocp, ws_init, options) if options is not None else real(ocp, ws_init)
+            rec = dict(ws0=np.clip(np.asarray(ws_init, float), ocp.lower, ocp.upper), accepted=[])
+
+            def accept_spy(xs, ws):
+                ok = accept(xs, ws)
+                if ok:
+                    rec["accepted"].append((np.array(xs), np.array(ws)))
+                return ok
+
+            res = real(ocp, ws_init, options, accept=accept_spy)
+            rec["result"] = res
+            _runs.append(rec)
+            return res
+
+        mp = pytest.MonkeyPatch()
+        mp.setattr(chddp_mod, "solve_ddp", spy)
+        try:
+            problem = load_problem(path)
+            result = solve(problem, SolveOptions(cache_dir=iris_cache))
+        finally:
+            mp.undo()
+        out[path.stem] = problem, result, runs
+    return out
+
+
+@pytest.mark.parametrize("name", [p.stem for p in STAGE2_PROBLEMS])
+def test_stage2_never_increases_objective(stage2_records, name):
+    problem, result, runs = stage2_records[name]
+    system = problem.make_system()
+    ran = [c for c in result.candidates if c.stage2 is not None]
+    assert ran, f"{name}: stage 2 ran on no candidate"
+    assert len(runs) == len(ran)
+    for c, rec in zip(ran, runs):
+        assert rec["result"] is c.stage2
+        args = (system, problem.start, problem.goal, problem.goal_tolerance)
+        j0, _ = evaluate(*args, rec["ws0"], c.modes)
+        j1, _ = evaluate(*args, c.stage2.ws, c.modes)
+        assert j1 <= j0 + 1e-9 * max(1.0, abs(j0)), f"{name}: stage 2 raised the objective {j0} -> {j1}"
+        if c.origin == "stage 2":
+            assert c.cost == pytest.approx(j1, rel=1e-12)
+        else:  # the pipeline kept the stage-1 trajectory: only when it is cheaper and valid
+            assert c.success and c.cost <= j1
+        # the stage-2 output is the stage-2 start or one of its accepted (checked) iterates
+        if rec["accepted"]:
+            np.testing.assert_allclose(c.stage2.ws, rec["accepted"][-1][1], atol=1e-12)
+        else:
+            np.testing.assert_allclose(c.stage2.ws, rec["ws0"], atol=1e-12)
+
+
+@pytest.mark.parametrize("name", [p.stem for p in STAGE2_PROBLEMS])
+def test_stage2_iterates_collision_free(stage2_records, name):
+    problem, result, runs = stage2_records[name]
+    system = problem.make_system()
+    env = problem.environment()
+    n_checked = 0
+    for c in result.candidates:
+        if c.stage2 is None:
+            assert c.stage2_iterates == ()
+            continue
+        assert len(c.stage2_iterates) >= 1
+        np.testing.assert_allclose(c.stage2_iterates[0][0], problem.start, atol=1e-12)
+        for k, xs in enumerate(c.stage2_iterates):
+            rep = check_trajectory(env, system.footprint, system.config(xs))
+            assert rep.collision_free, f"{name}: stage-2 iterate {k} collides at pose {rep.first_collision}"
+            n_checked += 1
+        # the stage-2 trajectory is the last accepted iterate (re-simulated)
+        np.testing.assert_allclose(c.stage2.xs, c.stage2_iterates[-1], atol=1e-6)
+    # the iterates handed to accept() are true rollouts of their controls and collision free
+    for rec in runs:
+        for xs, ws in rec["accepted"]:
+            modes = next(c.modes for c in result.candidates if c.stage2 is rec["result"])
+            np.testing.assert_allclose(system.rollout(problem.start, ws, modes), xs, atol=1e-8)
+    assert n_checked >= 2
+
+
+# ------------------------------------------------------------------------------------------
+# (c) seeded random problems, (d) determinism
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("seed", [0, 1, 2, 3])
+def test_random_problem_solved(iris_cache, seed):
+    problem = random_problem(seed, "box_pushing", horizon=260)
+    assert len(problem.obstacles) >= 3
+    result = solve(problem, SolveOptions(cache_dir=iris_cache))
+    _check_solution(problem, result)
+
+
+def test_same_seed_same_result():
+    """Two independent runs (no IRIS cache, so regions are recomputed) agree exactly."""
+    assert random_problem(5) == random_problem(5)
+    problem = load_problem(PROBLEMS / "box_easy.yaml")
+    a = solve(problem, SolveOptions(seed=0, cache_dir=None))
+    b = solve(problem, SolveOptions(seed=0, cache_dir=None))
+    assert a.success and b.success
+    assert a.cost == b.cost
+    np.testing.assert_array_equal(a.us, b.us)
+    np.testing.assert_array_equal(a.modes, b.modes)
+    assert len(a.regions) == len(b.regions)
+    for (A1, b1), (A2, b2) in zip(zip(a.regions.A, a.regions.b), zip(b.regions.A, b.regions.b)):
+        np.testing.assert_array_equal(A1, A2)
+        np.testing.assert_array_equal(b1, b2)
+
+
+# ------------------------------------------------------------------------------------------
+# (e) vertex region test vs circle test
+# ------------------------------------------------------------------------------------------
+
+def test_vertex_test_accepts_all_that_circle_test_accepts(solved, record_property, capsys):
+    rows = []
+    less_conservative = 0
+    for path in BOX:
+        for test in ("vertices", "circle"):
+            problem, result = solved(path, test)
+            system = problem.make_system()
+            trajs = [c.xs for c in result.candidates] + [x for c in result.candidates for x in c.stage2_iterates]
+            n_circle = n_vertex = n_knots = 0
+            for xs in trajs:
+                poses = system.config(xs)
+                circ = circles_in_regions(result.regions, poses[:, :2], system.circumradius)
+                vert = footprints_in_regions(result.regions, place_footprint(system.footprint, poses))
+                bad = np.flatnonzero(circ & ~vert)
+                assert bad.size == 0, f"{problem.name}: circle test accepts knots {bad[:5]} the vertex test rejects"
+                # a trajectory the circle test accepts is accepted by the vertex test
+                if circ.all():
+                    assert vert.all()
+                n_circle, n_vertex, n_knots = n_circle + circ.sum(), n_vertex + vert.sum(), n_knots + len(xs)
+                less_conservative += int(np.sum(vert & ~circ))
+            if test == "circle" and result.success:
+                rep = check_trajectory(problem.environment(), system.footprint, system.config(result.xs))
+                assert rep.collision_free, f"{problem.name} (circle test): solution collides"
+            rows.append((problem.name, test, result.status, result.cost, int(n_vertex), int(n_circle), n_knots))
+    # the vertex test is strictly less conservative somewhere on the shipped box problems
+    assert less_conservative > 0
+    with capsys.disabled():
+        print("\nregion test comparison (problem, test used in stage 2, status, cost, knots in "
+              "regions by vertex test / by circle test / total):")
+        for r in rows:
+            print(f"  {r[0]:<16} {r[1]:<9} {r[2]:<17} {r[3]:10.4f} {r[4]:6d} {r[5]:6d} {r[6]:6d}")
+    record_property("region_test_comparison", rows)
+
+
+# ------------------------------------------------------------------------------------------
+# the pipeline keeps the best solution it had in hand
+# ------------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("path", BOX, ids=[p.stem for p in BOX])
+def test_result_not_worse_than_a_feasible_stage1_trajectory(solved, path):
+    problem, result = solved(path)
+    system = problem.make_system()
+    env = problem.environment()
+    feasible = []
+    for c in result.candidates:
+        xs1 = system.rollout(problem.start, c.stage1.us, c.stage1.modes)
+        ok = check_trajectory(env, system.footprint, system.config(xs1)).collision_free
+        ok = ok and np.all(_goal_error(system, xs1[-1], problem.goal) <= problem.goal_tolerance + 1e-9)
+        if ok:
+            j, _ = evaluate(system, problem.start, problem.goal, problem.goal_tolerance, c.stage1.us,
+                            c.stage1.modes)
+            feasible.append(j)
+    if not feasible:
+        pytest.skip("no stage-1 trajectory is feasible on its own")
+    assert result.cost <= min(feasible) + 1e-9, (
+        f"{problem.name}: returned cost {result.cost:.4f} > feasible stage-1 cost {min(feasible):.4f}")
