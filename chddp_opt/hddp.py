@@ -12,7 +12,7 @@ controls, and adds the mode-sparsity cost ``C_ST sum_a g(p_a)`` (the continuous 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from functools import lru_cache
 
 import casadi as ca
