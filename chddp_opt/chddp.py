@@ -313,7 +313,8 @@ def stage2(system: HybridSystem, problem: Problem, checker: _Checker, stage1: HD
         seg = checker.segment_regions(xs)
         missing = seg < 0
         if missing.any():
-            seg[missing] = _nearest_regions(checker.regions, ref[1:, :2][missing])
+            ix, iy, _ = system.pose
+            seg[missing] = _nearest_regions(checker.regions, ref[1:][missing][:, [ix, iy]])
         for weight in (options.region_weight, options.region_weight * 30):
             res = solve_ddp(ocp_for(seg, weight, margin=0.02), us, replace(options.stage2, max_iter=80))
             us, xs = res.ws, res.xs
@@ -357,10 +358,6 @@ def goal_error(system: HybridSystem, x: np.ndarray, goal: np.ndarray) -> np.ndar
     for i in system.angle_indices:
         e[i] = abs((x[i] - goal[i] + np.pi) % (2 * np.pi) - np.pi)
     return e
-
-
-class SolveFailure(RuntimeError):
-    """No solution (exit code 1): the message is the one-line reason."""
 
 
 def solve(problem: Problem, options: SolveOptions = SolveOptions(), method: str = "chddp") -> Result:
@@ -410,9 +407,9 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions(), method: str 
         t = time.perf_counter()
         res, iterates, note = stage2(system, problem, checker, h, ref, options)
         timings["stage2"] += time.perf_counter() - t
-        options_ = [(h.us, "stage 1")] + ([] if res is None else [(res.ws, "stage 2")])
+        trajectories = [(h.us, "stage 1")] + ([] if res is None else [(res.ws, "stage 2")])
         best_here = None
-        for us, origin in options_:
+        for us, origin in trajectories:
             xs = system.rollout(start, us, h.modes)  # the true fixed-mode trajectory
             cost, terms = evaluate(system, start, goal, problem.goal_tolerance, us, h.modes, options.weights)
             err = goal_error(system, xs[-1], goal)

@@ -22,6 +22,7 @@ from .costs import pseudo_huber, sparsity_tent, state_error
 from .ddp import DDPOptions, DDPResult, solve_ddp
 from .models import OCP, KnotModel, build_model
 from .objective import ObjectiveWeights, control_cost, goal_cost
+from .seeds import resample
 from .systems import HybridSystem
 
 
@@ -96,8 +97,6 @@ def reference_states(system: HybridSystem, path_xy: np.ndarray, x0: np.ndarray, 
     Positions follow the path; the remaining entries (the heading) go linearly from x0 to the goal,
     angles along the shorter way round.
     """
-    from .seeds import resample  # geometry helpers live with the seeds
-
     xy = resample(np.asarray(path_xy, float), T + 1)
     s = np.linspace(0.0, 1.0, T + 1)[:, None]
     d = np.asarray(goal, float) - x0
