@@ -12,9 +12,11 @@ Stage 2 fixes the modes found by stage 1 and minimises the original objective
 Because the penalty is zero at the start and non-negative, and every accepted step decreases
 objective + penalty, the original objective never rises above the stage-1 trajectory's.
 
-If the stage-1 trajectory (with its modes fixed) is not yet collision free, a restoration run with
-a heavy penalty towards regions assigned along the seed path comes first; its iterates are not
-stage-2 iterates.
+If the stage-1 trajectory (with its modes fixed) is collision free but some footprints lie in no
+single IRIS region (IRIS grows from points, so narrow spots can be missed), separating regions are
+built around those footprints (:func:`chddp_opt.regions.separating_region`). If it is not collision
+free, a restoration run with a heavy penalty towards regions assigned along the seed path comes
+first; its iterates are not stage-2 iterates.
 """
 
 from __future__ import annotations
@@ -26,6 +28,7 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
+import shapely
 
 from .ddp import DDPOptions, DDPResult, solve_ddp
 from .environment import CollisionReport, Environment, check_trajectory, place_footprint
@@ -33,7 +36,7 @@ from .hddp import HDDPOptions, HDDPResult, reference_states, solve_hddp
 from .models import OCP, KnotModel, build_model
 from .objective import ObjectiveWeights, control_cost, evaluate, goal_cost, one_hot
 from .problem import Problem
-from .regions import Regions, compute_regions
+from .regions import Regions, compute_regions, region_polygon, separating_region, with_regions
 from .seeds import SeedPath, homotopy_paths, rrt_path
 from .systems import HybridSystem
 
@@ -218,13 +221,14 @@ def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeig
 
 
 def _region_params(regions: Regions, assign: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(T, 3 MAX_FACES) rows A (row-major), b per knot; faces beyond MAX_FACES: the closest kept."""
+    """(T, 3 MAX_FACES) rows A (row-major), b per knot (inactive rows pad regions with fewer faces)."""
     rows = np.zeros((len(assign), 3 * MAX_FACES))
     rows[:, 2 * MAX_FACES:] = 1.0  # inactive padding: 0 v - 1 <= 0
     for i in np.unique(assign):
         A, b = regions.A[i], regions.b[i] - margin
-        if len(b) > MAX_FACES:
-            keep = np.argsort(b / np.linalg.norm(A, axis=1))[:MAX_FACES]
+        if len(b) > MAX_FACES:  # keep the faces nearest the region's centre
+            centre = np.asarray(region_polygon(A, b).centroid.coords[0])
+            keep = np.argsort((b - A @ centre) / np.linalg.norm(A, axis=1))[:MAX_FACES]
             A, b = A[keep], b[keep]
         row = np.zeros(3 * MAX_FACES)
         row[2 * MAX_FACES:] = 1.0
@@ -276,6 +280,37 @@ class _Checker:
                 out[t] = out[t + 1]
         return out
 
+    def patch(self, xs: np.ndarray) -> bool:
+        """Add separating regions around the footprints of segments that share no region.
+
+        Runs of uncovered segments are covered greedily: one region holds the convex hull of as
+        many consecutive footprints as stays collision free. Returns True if every segment of xs
+        then shares a region.
+        """
+        seg = self.segment_regions(xs)
+        verts = place_footprint(self.system.footprint, self.system.config(xs))  # (T+1, k, 2)
+        new_A, new_b = [], []
+        t, T = 0, len(seg)
+        while t < T:
+            if seg[t] >= 0:
+                t += 1
+                continue
+            best, end = None, t + 1  # the region must hold knots t .. end
+            while end <= T:
+                hull = shapely.MultiPoint(verts[t:end + 1].reshape(-1, 2)).convex_hull
+                region = separating_region(self.env, hull) if hull.geom_type == "Polygon" else None
+                if region is None:
+                    break
+                best, end = region, end + 1
+            if best is None:
+                return False
+            new_A.append(best[0])
+            new_b.append(best[1])
+            t = end - 1  # segments t .. end-2 are now covered
+        if new_A:
+            self.regions = with_regions(self.regions, new_A, new_b)
+        return self.in_regions(xs)
+
     def in_regions(self, xs: np.ndarray) -> bool:
         return bool(np.all(self.segment_regions(xs) >= 0))
 
@@ -308,6 +343,8 @@ def stage2(system: HybridSystem, problem: Problem, checker: _Checker, stage1: HD
     us = stage1.us
     xs = system.rollout(x0, us, modes)
     note = ""
+    if checker.exact(xs).collision_free and not checker.in_regions(xs) and checker.patch(xs):
+        note = "patched regions"
     if not checker.ok(xs):
         # restoration: pull the footprints into regions assigned along the seed path
         seg = checker.segment_regions(xs)

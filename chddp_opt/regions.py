@@ -40,6 +40,8 @@ __all__ = [
     "region_indices_vertices",
     "footprints_in_regions",
     "circles_in_regions",
+    "separating_region",
+    "with_regions",
 ]
 
 TOL = 1e-9
@@ -342,6 +344,53 @@ def compute_regions(
     if path is not None:
         _save(path, reg)
     return reg
+
+
+# ---------------------------------------------------------------------------- patch regions
+def _obstacle_pieces(env: Environment) -> list[Polygon]:
+    key = ("convex_pieces",)
+    if key not in env._cache:
+        env._cache[key] = [piece for o in env.obstacles for piece in convex_pieces(o)]
+    return env._cache[key]
+
+
+def separating_region(env: Environment, shape: Polygon, margin: float = _MARGIN
+                      ) -> tuple[np.ndarray, np.ndarray] | None:
+    """A convex free region that contains the convex polygon ``shape``, or None if it collides.
+
+    One half-plane per convex obstacle piece, through the piece's point nearest to ``shape`` and
+    normal to the nearest-point segment (the piece lies beyond it, ``shape`` before it), plus the
+    workspace box; redundant half-planes are dropped. IRIS grows regions from a point, so a
+    footprint can lie in the free space yet in no single region at a narrow spot; this region
+    holds it by construction. Returns (A (f, 2), b (f,)).
+    """
+    (x0, y0), (x1, y1) = env.workspace
+    if not env.workspace_box.covers(shape):
+        return None
+    A = [np.array([1.0, 0.0]), np.array([-1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.0, -1.0])]
+    b = [x1, -x0, y1, -y0]
+    for piece in _obstacle_pieces(env):
+        if shape.intersects(piece):
+            return None
+        p_shape, p_obst = np.asarray(shapely.shortest_line(shape, piece).coords)
+        nrm = p_obst - p_shape
+        nrm /= np.linalg.norm(nrm)
+        A.append(nrm)
+        b.append(float(nrm @ p_obst) - margin)
+    A, b = np.array(A), np.array(b)
+    poly = region_polygon(A, b)
+    if poly.is_empty:
+        return None
+    # keep the half-planes that touch the region's boundary
+    V = np.asarray(poly.exterior.coords)[:-1]
+    active = np.min(np.abs(V @ A.T - b), axis=0) <= 1e-7 * (1 + np.abs(b))
+    return A[active], b[active]
+
+
+def with_regions(regions: Regions, A_new, b_new) -> Regions:
+    """``regions`` plus extra (A, b) regions (coverage is left as computed by IRIS)."""
+    return Regions(regions.A + tuple(A_new), regions.b + tuple(b_new), regions.coverage, regions.seconds,
+                   regions.inflation, regions.from_cache)
 
 
 # ---------------------------------------------------------------------------- containment tests

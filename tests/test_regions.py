@@ -146,3 +146,31 @@ def test_circle_test_exact_on_a_box():
     assert footprints_in_regions(reg, (sq + [0.5, 0.0])[None]).tolist() == [True]
     assert footprints_in_regions(reg, (sq + [0.5 + 1e-6, 0.0])[None]).tolist() == [False]
     assert region_index_vertices(reg, sq * 10) == -1
+
+
+def test_separating_region_holds_the_shape_and_no_obstacle():
+    """Patch regions (stage 2 uses them where no IRIS region holds a footprint): exact geometry."""
+    from chddp_opt.regions import region_polygon, separating_region
+
+    env = Environment.from_lists([[0, 0], [10, 10]], [
+        [[2, 2], [6, 2], [6, 3], [3, 3], [3, 6], [2, 6]],  # L shape (non-convex)
+        [[7, 6], [9, 6], [9, 8], [7, 8]],
+    ])
+    rng = np.random.default_rng(0)
+    made = 0
+    for _ in range(60):
+        c, th = rng.uniform(0.5, 9.5, 2), rng.uniform(-np.pi, np.pi)
+        box = place_footprint(np.array([[0.3, 0.2], [-0.3, 0.2], [-0.3, -0.2], [0.3, -0.2]]),
+                              np.array([[c[0], c[1], th]]))[0]
+        shape = shapely.Polygon(box)
+        region = separating_region(env, shape)
+        collides = any(shape.intersects(o) for o in env.obstacles) or not env.workspace_box.covers(shape)
+        assert (region is None) == collides
+        if region is None:
+            continue
+        made += 1
+        poly = region_polygon(*region)
+        assert poly.buffer(1e-9).covers(shape)
+        assert all(poly.intersection(o).area < 1e-12 for o in env.obstacles)
+        assert env.workspace_box.buffer(1e-9).covers(poly)
+    assert made >= 20
