@@ -295,13 +295,15 @@ class _Checker:
             if seg[t] >= 0:
                 t += 1
                 continue
-            best, end = None, t + 1  # the region must hold knots t .. end
+            # the region must hold knots t .. end: grow the run while the hull is free (cheap
+            # shapely test), then build the region once
+            hull, end = None, t + 1
             while end <= T:
-                hull = shapely.MultiPoint(verts[t:end + 1].reshape(-1, 2)).convex_hull
-                region = separating_region(self.env, hull) if hull.geom_type == "Polygon" else None
-                if region is None:
+                h = shapely.MultiPoint(verts[t:end + 1].reshape(-1, 2)).convex_hull
+                if h.geom_type != "Polygon" or not self._hull_free(h):
                     break
-                best, end = region, end + 1
+                hull, end = h, end + 1
+            best = None if hull is None else separating_region(self.env, hull)
             if best is None:
                 return False
             new_A.append(best[0])
@@ -310,6 +312,9 @@ class _Checker:
         if new_A:
             self.regions = with_regions(self.regions, new_A, new_b)
         return self.in_regions(xs)
+
+    def _hull_free(self, hull) -> bool:
+        return self.env.workspace_box.covers(hull) and not self.env.obstacle_union().intersects(hull)
 
     def in_regions(self, xs: np.ndarray) -> bool:
         return bool(np.all(self.segment_regions(xs) >= 0))
