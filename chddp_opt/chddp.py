@@ -40,7 +40,7 @@ from .regions import Regions, compute_regions, region_polygon, separating_region
 from .seeds import SeedPath, homotopy_paths, rrt_path
 from .systems import HybridSystem
 
-MAX_FACES = 24  # region faces passed to the penalty per knot (padded with inactive rows)
+FACE_BUCKETS = (8, 16, 32, 64)  # compiled stage-2 variants: faces per region passed to the penalty
 
 
 @dataclass(frozen=True)
@@ -194,17 +194,19 @@ def _footprint_vertices(system: HybridSystem, x: ca.SX) -> list[ca.SX]:
 
 
 @lru_cache(maxsize=32)
-def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeights()) -> KnotModel:
+def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeights(),
+                 faces: int = FACE_BUCKETS[0]) -> KnotModel:
     """Original objective plus ``w * sum_v sum_f max(0, A_f v - b_f)^2`` over two regions per knot.
 
     Knot t must lie in the region of the segment before it and of the segment after it, so that
     consecutive knots share a convex region and the straight sweep between them stays in it.
-    Per-knot parameters: one-hot mode (N_a), two regions each as A (MAX_FACES x 2, row-major) and
-    b (MAX_FACES), penalty weight w.
+    Per-knot parameters: one-hot mode (N_a), two regions each as A (faces x 2, row-major) and
+    b (faces), padded with inactive rows, and the penalty weight w. The penalty's cost grows with
+    ``faces``, so a few sizes are compiled and the smallest that fits is used.
     """
     n, m, na = system.n, system.m, system.n_modes
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
-    F = MAX_FACES
+    F = faces
     r = ca.SX.sym("r", na + 6 * F + 1)
     p = r[:na]
     penalty = 0
@@ -215,25 +217,25 @@ def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeig
         for v in _footprint_vertices(system, x):
             penalty += ca.sumsqr(ca.fmax(ca.mtimes(A, v) - b, 0))
     rT = ca.SX.sym("rT", 2 * n)
-    return build_model(f"{system.name}_stage2", x, u, r, system.relaxed(x, u, p),
+    return build_model(f"{system.name}_stage2_f{F}", x, u, r, system.relaxed(x, u, p),
                        {"control": control_cost(system, u, weights.control), "regions": r[-1] * penalty},
                        rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], weights.goal)})
 
 
-def _region_params(regions: Regions, assign: np.ndarray, margin: float = 0.0) -> np.ndarray:
-    """(T, 3 MAX_FACES) rows A (row-major), b per knot (inactive rows pad regions with fewer faces)."""
-    rows = np.zeros((len(assign), 3 * MAX_FACES))
-    rows[:, 2 * MAX_FACES:] = 1.0  # inactive padding: 0 v - 1 <= 0
+def _region_params(regions: Regions, assign: np.ndarray, faces: int, margin: float = 0.0) -> np.ndarray:
+    """(T, 3 faces) rows A (row-major), b per knot, padded with inactive rows ``0 v - 1 <= 0``."""
+    rows = np.zeros((len(assign), 3 * faces))
+    rows[:, 2 * faces:] = 1.0
     for i in np.unique(assign):
         A, b = regions.A[i], regions.b[i] - margin
-        if len(b) > MAX_FACES:  # keep the faces nearest the region's centre
+        if len(b) > faces:  # only past the largest bucket: keep the faces nearest the centre
             centre = np.asarray(region_polygon(A, b).centroid.coords[0])
-            keep = np.argsort((b - A @ centre) / np.linalg.norm(A, axis=1))[:MAX_FACES]
+            keep = np.argsort((b - A @ centre) / np.linalg.norm(A, axis=1))[:faces]
             A, b = A[keep], b[keep]
-        row = np.zeros(3 * MAX_FACES)
-        row[2 * MAX_FACES:] = 1.0
+        row = np.zeros(3 * faces)
+        row[2 * faces:] = 1.0
         row[:2 * len(b)] = A.ravel()
-        row[2 * MAX_FACES:2 * MAX_FACES + len(b)] = b
+        row[2 * faces:2 * faces + len(b)] = b
         rows[assign == i] = row
     return rows
 
@@ -331,7 +333,6 @@ def stage2(system: HybridSystem, problem: Problem, checker: _Checker, stage1: HD
     """Fixed-mode, collision-constrained DDP from the stage-1 controls.
 
     Returns (result or None, accepted iterates' xs, note)."""
-    model = stage2_model(system, options.weights)
     modes = stage1.modes
     T = len(modes)
     x0 = np.asarray(problem.start, float)
@@ -340,10 +341,12 @@ def stage2(system: HybridSystem, problem: Problem, checker: _Checker, stage1: HD
     P = one_hot(modes, system.n_modes)
 
     def ocp_for(seg, weight, margin=0.0):
+        used = max(len(checker.regions.b[i]) for i in np.unique(seg))
+        faces = next((f for f in FACE_BUCKETS if f >= used), FACE_BUCKETS[-1])
         before = np.concatenate([seg[:1], seg[:-1]])  # knot t: segments t-1 and t
-        params = np.hstack([P, _region_params(checker.regions, before, margin),
-                            _region_params(checker.regions, seg, margin), np.full((T, 1), weight)])
-        return OCP(model, x0, params, goal_params, lower, upper)
+        params = np.hstack([P, _region_params(checker.regions, before, faces, margin),
+                            _region_params(checker.regions, seg, faces, margin), np.full((T, 1), weight)])
+        return OCP(stage2_model(system, options.weights, faces), x0, params, goal_params, lower, upper)
 
     us = stage1.us
     xs = system.rollout(x0, us, modes)
@@ -482,7 +485,7 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions(), method: str 
                                   stage2=0 if best.stage2 is None else best.stage2.iterations),
                   xs=best.xs, us=best.us, modes=best.modes,
                   K=None if best.stage2 is None or best.origin != "stage 2" else best.stage2.K, reason=reason,
-                  candidates=tuple(candidates), regions=regions, seed_paths=tuple(seeds))
+                  candidates=tuple(candidates), regions=checker.regions, seed_paths=tuple(seeds))
 
 
 def _failure(problem, system, options, timings, t_start, reason) -> Result:
