@@ -242,7 +242,9 @@ def _region_params(regions: Regions, assign: np.ndarray, faces: int, margin: flo
 
 def _membership(regions: Regions, verts: np.ndarray, tol: float = 1e-9) -> np.ndarray:
     """verts (N, k, 2) -> (N, R) bool: all k vertices of row n inside region r."""
-    return np.stack([np.all(verts @ A.T <= b + tol, axis=(1, 2)) for A, b in zip(regions.A, regions.b)], axis=1)
+    A, b, starts = regions.stacked()
+    viol = np.max(verts @ A.T - b, axis=1)  # (N, F): worst vertex per face
+    return np.maximum.reduceat(viol, starts, axis=1) <= tol
 
 
 def _nearest_regions(regions: Regions, points: np.ndarray) -> np.ndarray:

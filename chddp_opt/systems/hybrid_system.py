@@ -125,11 +125,20 @@ class HybridSystem:
 
     def rollout(self, x0: np.ndarray, us: np.ndarray, modes: np.ndarray) -> np.ndarray:
         """States (T+1, n) from x0 (n,), controls (T, m) and modes (T,)."""
-        xs = np.empty((len(us) + 1, self.n))
+        T = len(us)
+        P = np.zeros((T, self.n_modes))
+        P[np.arange(T), np.asarray(modes, int)] = 1.0
+        xs = np.empty((T + 1, self.n))
         xs[0] = x0
-        for t, (u, a) in enumerate(zip(us, modes)):
-            xs[t + 1] = self.step(xs[t], u, int(a))
+        if T:
+            xs[1:] = np.asarray(self._rollout_fn(T)(np.asarray(x0, float), np.asarray(us, float).T, P.T)).T
         return xs
+
+    def _rollout_fn(self, T: int) -> ca.Function:
+        cache = self.__dict__.setdefault("_rollouts", {})
+        if T not in cache:
+            cache[T] = self._step_fn.mapaccum(T)
+        return cache[T]
 
     def config(self, xs: np.ndarray) -> np.ndarray:
         """Poses (N, 3) = (x, y, theta) from states (N, n); theta = 0 without orientation."""
