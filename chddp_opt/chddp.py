@@ -55,6 +55,9 @@ class SolveOptions:
         region_test: ``"vertices"`` (all footprint vertices in one region, exact for convex
             footprints) or ``"circle"`` (centre in a region shrunk by the circumradius).
         region_weight: penalty weight keeping footprints in their regions during stage 2.
+        multi_start: when no candidate succeeds, rerun both stages on the shortest seed from each
+            single mode (p one-hot), then with a 1.6 times longer horizon (when the problem does
+            not fix it), until one succeeds.
         cache_dir: IRIS cache folder (None: no cache).
     """
 
@@ -65,6 +68,7 @@ class SolveOptions:
     max_regions: int = 30
     region_test: str = "vertices"
     region_weight: float = 1e3
+    multi_start: bool = True
     weights: ObjectiveWeights = ObjectiveWeights()
     hddp: HDDPOptions = HDDPOptions()
     stage2: DDPOptions = field(default_factory=lambda: DDPOptions(max_iter=150, tol_cost=1e-6))
@@ -443,13 +447,11 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions(), method: str 
     timings["regions"] = time.perf_counter() - t
     checker = _Checker(system, env, regions, options.region_test)
 
-    candidates = []
-    T_fixed = problem.horizon
-    for sp in seeds:
-        T = T_fixed or choose_horizon(system, sp.length, start, options.seed)
+    def candidate(sp: SeedPath, T: int, p_init: np.ndarray | None) -> Candidate:
         ref = reference_states(system, sp.points, start, goal, T)
         t = time.perf_counter()
-        h = solve_hddp(system, start, goal, problem.goal_tolerance, ref, options.hddp)
+        h = solve_hddp(system, start, goal, problem.goal_tolerance, ref, options.hddp,
+                       p_init=None if p_init is None else np.tile(p_init, (T, 1)))
         timings["stage1"] += time.perf_counter() - t
         t = time.perf_counter()
         res, iterates, note = stage2(system, problem, checker, h, ref, options)
@@ -468,7 +470,26 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions(), method: str 
             # into the regions can cost more than it saves)
             if best_here is None or (c.success and (not best_here.success or c.cost < best_here.cost)):
                 best_here = c
-        candidates.append(best_here)
+        return best_here
+
+    candidates = []
+    for sp in seeds:
+        T = problem.horizon or choose_horizon(system, sp.length, start, options.seed)
+        candidates.append(candidate(sp, T, None))
+    if not any(c.success for c in candidates) and options.multi_start:
+        # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
+        # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
+        # here, with 1.6 times more steps (slow modes need them)
+        T0 = problem.horizon or choose_horizon(system, seeds[0].length, start, options.seed)
+        starts = [(T0, a) for a in range(system.n_modes if system.n_modes > 1 else 0)]
+        if problem.horizon is None:
+            starts += [(int(1.6 * T0), None)] + [(int(1.6 * T0), a) for a in range(system.n_modes)]
+        for T, a in starts:
+            c = candidate(seeds[0], T, None if a is None else np.eye(system.n_modes)[a])
+            how = f"multi-start T={T}" + ("" if a is None else f" from mode {a}")
+            candidates.append(replace(c, note=f"{how}; {c.note}".rstrip("; ")))
+            if c.success:
+                break
     ok = [c for c in candidates if c.success]
     best = min(ok or candidates, key=lambda c: (not c.collision.collision_free, not c.reached_goal, c.cost))
     timings["total"] = time.perf_counter() - t_start

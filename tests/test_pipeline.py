@@ -221,6 +221,14 @@ def test_random_problem_solved(iris_cache, seed):
     _check_solution(problem, result)
 
 
+@pytest.mark.parametrize("system, seed", [("dubins_gears", 0), ("dubins_gears", 2), ("hybrid_integrator", 1)])
+def test_random_problem_other_systems_solved(iris_cache, system, seed):
+    """Horizon chosen by the pipeline (these dubins seeds are solved by the multi-start)."""
+    problem = random_problem(seed, system)
+    result = solve(problem, SolveOptions(cache_dir=iris_cache))
+    _check_solution(problem, result)
+
+
 def test_same_seed_same_result():
     """Two independent runs (no IRIS cache, so regions are recomputed) agree exactly."""
     assert random_problem(5) == random_problem(5)
