@@ -481,9 +481,10 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions(), method: str 
         # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
         # here, with 1.6 times more steps (slow modes need them)
         T0 = problem.horizon or choose_horizon(system, seeds[0].length, start, options.seed)
-        starts = [(T0, a) for a in range(system.n_modes if system.n_modes > 1 else 0)]
+        singles = list(range(system.n_modes)) if system.n_modes > 1 else []
+        starts = [(T0, a) for a in singles]
         if problem.horizon is None:
-            starts += [(int(1.6 * T0), None)] + [(int(1.6 * T0), a) for a in range(system.n_modes)]
+            starts += [(int(1.6 * T0), a) for a in [None] + singles]
         for T, a in starts:
             c = candidate(seeds[0], T, None if a is None else np.eye(system.n_modes)[a])
             how = f"multi-start T={T}" + ("" if a is None else f" from mode {a}")
