@@ -72,12 +72,12 @@ def speed(horizons=(100, 200, 400), repeats: int = 15) -> list[dict]:
 
 def hddp_speed(T: int = 200, repeats: int = 5) -> dict:
     """Stage-1 time per DDP iteration on box pushing (goal behind the box, rotated 90 degrees)."""
-    from .hddp import reference_states, solve_hddp
+    from .stage1 import reference_states, solve_stage1
 
     s = make_system("box_pushing")
     x0, goal, tol = np.zeros(3), np.array([-2.0, 0.0, np.pi / 2]), np.array([0.1, 0.1, 0.2])
     ref = reference_states(s, np.array([x0[:2], goal[:2]]), x0, goal, T)
-    t, h = _median_time(lambda: solve_hddp(s, x0, goal, tol, ref), repeats)
+    t, h = _median_time(lambda: solve_stage1(s, x0, goal, tol, ref), repeats)
     return dict(T=T, hddp_ms_per_iter=round(t / h.iterations * 1e3, 4),
                 hddp_us_per_knot_iter=round(t / h.iterations / T * 1e6, 3), iterations=h.iterations,
                 total_ms=round(t * 1e3, 2))
@@ -107,7 +107,7 @@ def pipeline(paths=None, runs: int = 5) -> list[dict]:
     (compiled code and IRIS regions cached, as on a user's second run)."""
     import tempfile
 
-    from .chddp import SolveOptions, solve
+    from .pipeline import SolveOptions, solve
     from .problem import load_problem
 
     rows = []
@@ -121,4 +121,27 @@ def pipeline(paths=None, runs: int = 5) -> list[dict]:
             rows.append(dict(problem=problem.name, median_total_s=med("total"), regions_s=med("regions"),
                              seed_s=med("seed"), stage1_s=med("stage1"), stage2_s=med("stage2"),
                              success=all(r.success for r in results), cost=results[0].cost))
+    return rows
+
+
+#: seeded random problems per system that the README's success rates are measured on
+RANDOM_SEEDS = {"box_pushing": range(16), "hybrid_integrator": range(10), "dubins_gears": range(10)}
+
+
+def random_problems(systems=None, seeds: dict | None = None) -> list[dict]:
+    """Solve seeded random problems (``random_problem(seed, system)``, horizon chosen by the
+    pipeline): one row per problem with success, cost, mode switches, shortest segment, seconds."""
+    from .pipeline import SolveOptions, solve
+    from .problem import random_problem
+
+    seeds = seeds or RANDOM_SEEDS
+    rows = []
+    for system in systems or list(seeds):
+        for seed in seeds[system]:
+            problem = random_problem(seed, system)
+            t = time.perf_counter()
+            r = solve(problem, SolveOptions(seed=0))
+            rows.append(dict(system=system, seed=seed, success=r.success, cost=r.cost,
+                             mode_switches=r.mode_switches, shortest_segment=r.shortest_segment,
+                             horizon=r.horizon, seconds=round(time.perf_counter() - t, 3)))
     return rows

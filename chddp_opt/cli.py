@@ -16,7 +16,7 @@ import sys
 import tempfile
 from pathlib import Path
 
-METHODS = ("chddp", "kdrrt", "kdrrt+chddp", "miqp")
+from . import METHODS
 
 
 class _Parser(argparse.ArgumentParser):
@@ -76,11 +76,11 @@ def _solve(args) -> int:
     if args.method != "chddp":
         print(f"chddp: method {args.method!r} is not available in this version (use chddp)", file=sys.stderr)
         return 2
-    from .chddp import SolveOptions, solve
     from .compiled import cache_dir
+    from .pipeline import SolveOptions, solve
 
     options = SolveOptions(seed=args.seed, cache_dir=str(cache_dir() / "iris"))
-    result = solve(problem, options, method=args.method)
+    result = solve(problem, options)
     if not args.quiet:
         print(result)
     if args.out:
@@ -95,7 +95,7 @@ def _solve(args) -> int:
             print(f"chddp: --out: cannot write to {out}: {e.strerror or e}", file=sys.stderr)
             return 2
     if not result.success:
-        print(f"chddp: no solution: {result.reason or result.status}", file=sys.stderr)
+        print(f"chddp: no solution: {result.reason or result.status.value}", file=sys.stderr)
         return 1
     return 0
 
@@ -104,8 +104,7 @@ def _plot(problem, result, out: Path) -> None:
     from .plotting import plot_solution
 
     system = problem.make_system()
-    regions = None if result.regions is None else list(zip(result.regions.A, result.regions.b))
-    plot_solution(out / "solution.png", problem.workspace, list(problem.obstacles), regions=regions,
+    plot_solution(out / "solution.png", problem.workspace, list(problem.obstacles), regions=result.regions,
                   seed_paths=[s.points for s in result.seed_paths], xs=result.xs, modes=result.modes,
                   system=system, title=f"{problem.name}: cost {result.cost:.4g}",
                   start=problem.start, goal=problem.goal)

@@ -26,6 +26,8 @@ from .models import OCP
 # ----------------------------------------------------------------------------------------------
 # numba kernels
 
+QP_OK, QP_NOT_PD, QP_MAX_ITER = 0, 1, 2  # return codes of the knot QP and the backward pass
+
 
 @nb.njit(cache=True, inline="always")
 def _cholesky(A, L, nf):
@@ -64,8 +66,9 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
     """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
 
     Primal active set from d = 0 (feasible: the nominal control satisfies the bounds).
-    Writes d (m,), gains K (m, n) = 0 on clamped rows, free mask. Returns False if H is not
-    positive definite on the free set (the caller raises the regularisation).
+    Writes d (m,), gains K (m, n) = 0 on clamped rows, free mask. Returns QP_OK, QP_NOT_PD if H
+    is not positive definite on the free set, or QP_MAX_ITER if the active set did not settle
+    within max_iter changes (the caller raises the regularisation in both cases).
     """
     m = H.shape[0]
     n = Qux.shape[1]
@@ -80,6 +83,11 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
             state[i] = 1
     idx = np.empty(m, np.int64)
     nu = 0.0
+    settled = False
+    eq_present = False
+    for i in range(m):
+        if a[i] != 0.0:
+            eq_present = True
     for _ in range(max_iter):
         nf = 0
         for i in range(m):
@@ -94,7 +102,7 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
             for c in range(nf):
                 HF[r, c] = H[i, idx[c]]
         if nf > 0 and not _cholesky(HF, L, nf):
-            return False
+            return QP_NOT_PD
         # equality-constrained Newton point on the free set
         for r in range(nf):
             i = idx[r]
@@ -141,6 +149,24 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
             d[block] = lo[block] if block_side < 0 else hi[block]
             continue
         # optimal on the working set: release the bound with the most negative multiplier
+        if not has_eq and eq_present:
+            # every simplex entry sits at a bound, so the free set does not fix the equality's
+            # multiplier nu: take the nu that makes the bound multipliers as non-negative as
+            # possible (lower bounds need g_i + nu >= 0, upper bounds g_i + nu <= 0)
+            nu_lo, nu_hi = -1e300, 1e300
+            for i in range(m):
+                if a[i] != 0.0 and (state[i] == -1 or state[i] == 1):
+                    gi = g[i]
+                    for j in range(m):
+                        gi += H[i, j] * d[j]
+                    if state[i] == -1:
+                        nu_lo = max(nu_lo, -gi)
+                    else:
+                        nu_hi = min(nu_hi, -gi)
+            if nu_lo <= nu_hi:
+                nu = nu_lo if nu_lo > -1e300 else (nu_hi if nu_hi < 1e300 else 0.0)
+            else:
+                nu = 0.5 * (nu_lo + nu_hi)
         worst, worst_val = -1, -1e-10
         for i in range(m):
             if state[i] == -1 or state[i] == 1:
@@ -151,8 +177,11 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
                 if lam < worst_val:
                     worst, worst_val = i, lam
         if worst < 0:
+            settled = True
             break
         state[worst] = 0
+    if not settled:
+        return QP_MAX_ITER
     # gains on the free set, projected onto the null space of the equality
     nf = 0
     for i in range(m):
@@ -163,7 +192,7 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
         for c in range(n):
             K[i, c] = 0.0
     if nf == 0:
-        return True
+        return QP_OK
     has_eq = False
     for r in range(nf):
         if a[idx[r]] != 0.0:
@@ -171,7 +200,7 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
         for c in range(nf):
             HF[r, c] = H[idx[r], idx[c]]
     if not _cholesky(HF, L, nf):
-        return False
+        return QP_NOT_PD
     az = 0.0
     if has_eq:
         for r in range(nf):
@@ -191,7 +220,7 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
                 tmp[r] -= z[r] * at / az
         for r in range(nf):
             K[idx[r], c] = tmp[r]
-    return True
+    return QP_OK
 
 
 @nb.njit(cache=True)
@@ -199,7 +228,8 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
     """Riccati sweep. D: (T, S) knot derivatives, DT: terminal (1 + n + n*n,).
 
     dlo, dhi: (T, m) bounds on the step, lower - w_bar and upper - w_bar. Writes k (T, m),
-    K (T, m, n), free (T, m). Returns (ok, dV1, dV2): expected cost change alpha dV1 + alpha^2 dV2.
+    K (T, m, n), free (T, m). Returns (code, dV1, dV2): code QP_OK or the failing knot QP's code;
+    expected cost change alpha dV1 + alpha^2 dV2.
     """
     T = D.shape[0]
     o_fx = n
@@ -273,8 +303,9 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
             for j in range(m):
                 Huu[i, j] = 0.5 * (Quu[i, j] + Quu[j, i])
             Huu[i, i] += mu
-        if not _qp(Huu, Qu, dlo[t], dhi[t], a, Qux, d, K[t], free[t], L, HF, y, z, tmp, qp_iter):
-            return False, 0.0, 0.0
+        code = _qp(Huu, Qu, dlo[t], dhi[t], a, Qux, d, K[t], free[t], L, HF, y, z, tmp, qp_iter)
+        if code != QP_OK:
+            return code, 0.0, 0.0
         Kt = K[t]
         for i in range(m):
             k[t, i] = d[i]
@@ -303,7 +334,7 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
                     s += Kt[r, i] * (qk + Qux[r, j]) + Qux[r, i] * Kt[r, j]
                 Vxx[i, j] = s
                 Vxx[j, i] = s
-    return True, dV1, dV2
+    return QP_OK, dV1, dV2
 
 
 # ----------------------------------------------------------------------------------------------
@@ -313,12 +344,20 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
 class Status(enum.Enum):
     CONVERGED = "converged"  # relative cost change or step below tolerance
     MAX_ITERATIONS = "max_iterations"
-    REGULARISATION_LIMIT = "regularisation_limit"  # no descent step even with mu_max
+    REGULARISATION_LIMIT = "regularisation_limit"  # no convex knot QP even with mu_max
     NO_PROGRESS = "no_progress"  # line search failed at every regularisation
 
     @property
     def ok(self) -> bool:
         return self is Status.CONVERGED
+
+
+REASONS = {
+    Status.CONVERGED: "",
+    Status.MAX_ITERATIONS: "iteration limit reached before the stopping rule held",
+    Status.REGULARISATION_LIMIT: "a knot QP stayed non-convex (or its active set did not settle) up to mu_max",
+    Status.NO_PROGRESS: "no line-search step was accepted up to mu_max",
+}
 
 
 @dataclass(frozen=True)
@@ -332,7 +371,7 @@ class DDPOptions:
         alphas: line-search step sizes, tried in order.
         mu_init, mu_factor, mu_min, mu_max: regularisation ``Quu + mu I`` and its schedule.
         armijo: accept a step when actual / expected decrease exceeds this.
-        qp_iter: active-set iterations of the per-knot QP.
+        qp_iter: active-set changes allowed in the per-knot QP (more is a failure, which raises mu).
         callbacks: called with an :class:`IterationInfo` after every iteration.
     """
 
@@ -353,6 +392,8 @@ class DDPOptions:
             raise ValueError(f"max_iter: must be >= 1, got {self.max_iter}")
         if not (0 < self.mu_min <= self.mu_max and self.mu_factor > 1):
             raise ValueError("mu_min, mu_max, mu_factor: need 0 < mu_min <= mu_max and mu_factor > 1")
+        if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
+            raise ValueError("alphas: need a non-empty sequence of steps in (0, 1]")
 
 
 @dataclass(frozen=True)
@@ -371,25 +412,32 @@ class DDPResult:
     """Outcome of one DDP solve.
 
     Attributes:
-        xs: (T+1, n) states; ws: (T, m) controls; k: (T, m) feedforward; K: (T, m, n) gains
-        (zero on clamped directions); free: (T, m) bool, controls not at a bound.
-        cost: total cost; cost_terms: per named term; iterations; status; history (per iteration).
+        status, reason: why it stopped (reason is "" when converged).
+        xs: (T+1, n) states; ws: (T, m) controls.
+        k: (T, m) feedforward; K: (T, m, n) gains (zero on clamped directions); free: (T, m) bool,
+            controls not at a bound. All three are computed by a backward pass about the returned
+            (xs, ws); they are None when that pass failed (no gains are ever mixed from two
+            trajectories).
+        cost: total cost; cost_terms: per named term; iterations; history (per iteration).
     """
 
     status: Status
     xs: np.ndarray
     ws: np.ndarray
-    k: np.ndarray
-    K: np.ndarray
-    free: np.ndarray
+    k: np.ndarray | None
+    K: np.ndarray | None
+    free: np.ndarray | None
     cost: float
     cost_terms: dict
     iterations: int
     seconds: float
+    reason: str = ""
     history: tuple[IterationInfo, ...] = field(repr=False, default=())
 
     def policy(self, t: int, x: np.ndarray) -> np.ndarray:
         """Feedback control at knot t: w_t + K_t (x - x_t), clamped by the caller's bounds."""
+        if self.K is None:
+            raise ValueError("no feedback gains: the final backward pass failed")
         return self.ws[t] + self.K[t] @ (np.asarray(x) - self.xs[t])
 
     def __str__(self) -> str:
@@ -423,16 +471,18 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
 
     ``accept(xs, ws)``, if given, must hold for a line-search trial to be accepted (stage 2 uses it
     to keep every iterate inside the free-space regions); it is assumed to hold for the initial
-    rollout.
+    rollout. Work arrays belong to this call (``ocp.create_data()``), so one OCP may be solved by
+    several threads at once.
     """
     t0 = time.perf_counter()
     model = ocp.model
+    data = ocp.create_data()
     T, n, m = ocp.T, model.n, model.m
     a = np.zeros(m)
     if model.simplex is not None:
         a[model.simplex[0]:model.simplex[1]] = 1.0
-    lower, upper = np.asarray(ocp.lower, float), np.asarray(ocp.upper, float)
-    xs, ws, cost = ocp.simulate(np.clip(np.asarray(ws_init, float), lower, upper))
+    lower, upper = ocp.lower, ocp.upper
+    xs, ws, cost = data.simulate(np.clip(np.asarray(ws_init, float), lower, upper))
     k = np.zeros((T, m))
     K = np.zeros((T, m, n))
     free = np.zeros((T, m), np.bool_)
@@ -441,27 +491,27 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
     status = Status.MAX_ITERATIONS
     it = 0
     for it in range(1, options.max_iter + 1):
-        D, DT = ocp.derivatives(xs, ws)
+        D, DT = data.derivatives(xs, ws)
         dlo, dhi = lower - ws, upper - ws
-        while True:  # backward pass, raising mu until every knot QP is convex
-            ok, dV1, dV2 = _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, options.qp_iter)
-            if ok:
+        while True:  # backward pass, raising mu until every knot QP is convex and settles
+            code, dV1, dV2 = _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, options.qp_iter)
+            if code == QP_OK:
                 break
             dmu = max(dmu * options.mu_factor, options.mu_factor)
             mu = max(mu * dmu, options.mu_min)
             if mu > options.mu_max:
                 break
-        if not ok:
+        if code != QP_OK:
             status = Status.REGULARISATION_LIMIT
             break
-        step_norm = float(np.mean(np.max(np.abs(k) / (np.abs(ws) + 1.0), axis=1)))
+        step_norm = float(np.mean(np.max(np.abs(k) / (np.abs(ws) + 1.0), axis=1))) if m else 0.0
         if step_norm < options.tol_step and dV1 > -1e-12 * max(1.0, abs(cost)):
             status = Status.CONVERGED
             _notify(options, history, IterationInfo(it, cost, 0.0, mu, step_norm, 0.0, False))
             break
         accepted = False
         for alpha in options.alphas:
-            xn, wn, cn = ocp.rollout(xs, ws, k, K, alpha)
+            xn, wn, cn = data.rollout(xs, ws, k, K, alpha)
             expected = -(alpha * dV1 + alpha * alpha * dV2)
             if not np.isfinite(cn):
                 continue
@@ -486,13 +536,27 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
             if mu > options.mu_max:
                 status = Status.NO_PROGRESS
                 break
-    # final gains about the returned trajectory
-    D, DT = ocp.derivatives(xs, ws)
-    ok, _, _ = _backward(D, DT, n, m, max(mu, options.mu_min), lower - ws, upper - ws, a, k, K, free,
-                         options.qp_iter)
-    return DDPResult(status=status, xs=xs, ws=ws, k=k.copy(), K=K.copy(), free=free.copy(), cost=cost,
+    # the policy's gains: the least-regularised backward pass about the returned trajectory
+    gains = final_gains(data, xs, ws, a, options.mu_min, options)
+    kk, KK, ff = gains if gains is not None else (None, None, None)
+    return DDPResult(status=status, xs=xs, ws=ws, k=kk, K=KK, free=ff, cost=cost,
                      cost_terms=ocp.cost_terms(xs, ws), iterations=it, seconds=time.perf_counter() - t0,
-                     history=tuple(history))
+                     reason=REASONS[status], history=tuple(history))
+
+
+def final_gains(data, xs: np.ndarray, ws: np.ndarray, a: np.ndarray, mu: float, options: DDPOptions):
+    """(k, K, free) from a backward pass about exactly (xs, ws), raising mu until it succeeds;
+    None if it never does. Fresh arrays, so a failed pass leaves nothing half-written behind."""
+    ocp = data.ocp
+    T, n, m = ocp.T, ocp.model.n, ocp.model.m
+    D, DT = data.derivatives(xs, ws)
+    while mu <= options.mu_max:
+        k, K, free = np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_)
+        code, _, _ = _backward(D, DT, n, m, mu, ocp.lower - ws, ocp.upper - ws, a, k, K, free, options.qp_iter)
+        if code == QP_OK:
+            return k, K, free
+        mu = max(mu * options.mu_factor, options.mu_min)
+    return None
 
 
 def _notify(options: DDPOptions, history: list, info: IterationInfo) -> None:

@@ -8,14 +8,15 @@ horizon the functions are mapped (``Function.map``) so one call evaluates all kn
 
 Per-knot derivative row layout (``KnotModel.diff``, one row of length ``S`` per knot):
 ``f (n) | f_x (n*n) | f_w (n*m) | l (1) | l_x (n) | l_w (m) | l_xx (n*n) | l_wx (m*n) | l_ww (m*m)``,
-matrices row-major. This is the model/data split of Crocoddyl: the model is immutable and
-shared, the arrays of one solve live in the solver.
+matrices row-major. This is the model/data split of Crocoddyl: a :class:`KnotModel` and an
+:class:`OCP` are immutable and may be shared (threads, batch studies); the work arrays of one
+solve are an :class:`OCPData` made by :meth:`OCP.create_data`, owned by that solve.
 """
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import casadi as ca
 import numpy as np
@@ -46,21 +47,31 @@ class KnotModel:
     terminal_terms: ca.Function  # (x, rT) -> (n_terminal_terms,)
     offsets: dict = field(default_factory=dict)
 
+    _maps: dict = field(default_factory=dict, repr=False)  # (kind, T) -> mapped Function
+    _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
+
     @property
     def size(self) -> int:
         return self.offsets["end"]
 
-    @lru_cache(maxsize=8)
+    def _mapped(self, kind: str, T: int) -> ca.Function:
+        key = (kind, T)
+        with self._lock:
+            if key not in self._maps:
+                if kind == "rollout":
+                    self._maps[key] = self.step.mapaccum(T)
+                else:
+                    self._maps[key] = getattr(self, kind).map(T)
+            return self._maps[key]
+
     def diff_map(self, T: int) -> ca.Function:
-        return self.diff.map(T)
+        return self._mapped("diff", T)
 
-    @lru_cache(maxsize=8)
     def rollout(self, T: int) -> ca.Function:
-        return self.step.mapaccum(T)
+        return self._mapped("rollout", T)
 
-    @lru_cache(maxsize=8)
     def terms_map(self, T: int) -> ca.Function:
-        return self.terms.map(T)
+        return self._mapped("terms", T)
 
 
 def build_model(name: str, x: ca.SX, w: ca.SX, r: ca.SX, f: ca.SX, running: dict[str, ca.SX],
@@ -148,7 +159,7 @@ class Evaluator:
 
 @dataclass(frozen=True, eq=False)
 class OCP:
-    """One discretised optimal control problem for the DDP core.
+    """One discretised optimal control problem for the DDP core (immutable data).
 
     Attributes:
         model: the compiled knot model.
@@ -166,55 +177,24 @@ class OCP:
 
     def __post_init__(self):
         md, T = self.model, self.params.shape[0]
-        n, m, nr = md.n, md.m, md.nr
-        if self.params.shape != (T, nr) or self.lower.shape != (T, m) or self.upper.shape != (T, m):
-            raise ValueError(f"OCP: params must be ({T}, {nr}) and bounds ({T}, {m})")
-        diff = Evaluator(md.diff_map(T), [(T, n), (T, m), (T, nr)], [(T, md.size)])
-        roll = Evaluator(md.rollout(T), [(n,), (T, n), (T, m), (T, m), (T, m, n), (T,), (T, m), (T, m),
-                                         (T, nr)], [(T, n), (T, m), (T,)])
-        term = Evaluator(md.terminal_diff, [(n,), (md.nr_terminal,)], [(1 + n + n * n,)])
-        for ev, i, val in ((diff, 2, self.params), (roll, 0, self.x0), (roll, 6, self.lower),
-                           (roll, 7, self.upper), (roll, 8, self.params), (term, 1, self.terminal_params)):
-            ev.args[i][...] = val
-        object.__setattr__(self, "_eval", (diff, roll, term))
+        if self.params.shape != (T, md.nr) or self.lower.shape != (T, md.m) or self.upper.shape != (T, md.m):
+            raise ValueError(f"OCP: params must be ({T}, {md.nr}) and bounds ({T}, {md.m})")
+        for name in ("x0", "params", "terminal_params", "lower", "upper"):
+            a = np.array(getattr(self, name), float)
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
 
     @property
     def T(self) -> int:
         return self.params.shape[0]
 
-    def rollout(self, xs_bar: np.ndarray, ws_bar: np.ndarray, k: np.ndarray, K: np.ndarray,
-                alpha: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """Closed-loop rollout w = clamp(ws_bar + alpha k + K (x - xs_bar)).
+    def create_data(self) -> "OCPData":
+        """Work arrays for one solve of this problem (not shared between solves)."""
+        return OCPData(self)
 
-        Returns xs (T+1, n), ws (T, m), total cost (fresh arrays).
-        """
-        _, roll, term = self._eval
-        a = roll.args
-        a[1][...] = xs_bar[:-1]
-        a[2][...] = ws_bar
-        a[3][...] = k
-        a[4][...] = K
-        a[5][...] = alpha
-        X, W, L = roll()
-        xs = np.empty((self.T + 1, self.model.n))
-        xs[0] = self.x0
-        xs[1:] = X
-        term.args[0][...] = xs[-1]
-        lT = term()[0][0]
-        return xs, W.copy(), float(L.sum() + lT)
-
+    # conveniences that allocate their own data (not for inner loops)
     def simulate(self, ws: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
-        """Open-loop rollout of controls ws (T, m), clamped to the bounds."""
-        T, n, m = self.T, self.model.n, self.model.m
-        return self.rollout(np.zeros((T + 1, n)), ws, np.zeros((T, m)), np.zeros((T, m, n)), 0.0)
-
-    def derivatives(self, xs: np.ndarray, ws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Knot derivatives (T, S) and terminal derivatives (1 + n + n*n,); views of work arrays."""
-        diff, _, term = self._eval
-        diff.args[0][...] = xs[:-1]
-        diff.args[1][...] = ws
-        term.args[0][...] = xs[-1]
-        return diff()[0], term()[0]
+        return self.create_data().simulate(ws)
 
     def cost(self, xs: np.ndarray, ws: np.ndarray) -> float:
         return float(sum(self.cost_terms(xs, ws).values()))
@@ -230,3 +210,52 @@ class OCP:
             for k, v in zip(self.model.terminal_term_names, vals):
                 out[k] = out.get(k, 0.0) + float(v)
         return out
+
+
+class OCPData:
+    """Preallocated buffers of one solve of an :class:`OCP` (Crocoddyl's ``createData``)."""
+
+    def __init__(self, ocp: OCP):
+        md, T = ocp.model, ocp.T
+        n, m, nr = md.n, md.m, md.nr
+        self.ocp = ocp
+        self._diff = Evaluator(md.diff_map(T), [(T, n), (T, m), (T, nr)], [(T, md.size)])
+        self._roll = Evaluator(md.rollout(T), [(n,), (T, n), (T, m), (T, m), (T, m, n), (T,), (T, m), (T, m),
+                                               (T, nr)], [(T, n), (T, m), (T,)])
+        self._term = Evaluator(md.terminal_diff, [(n,), (md.nr_terminal,)], [(1 + n + n * n,)])
+        for ev, i, val in ((self._diff, 2, ocp.params), (self._roll, 0, ocp.x0), (self._roll, 6, ocp.lower),
+                           (self._roll, 7, ocp.upper), (self._roll, 8, ocp.params),
+                           (self._term, 1, ocp.terminal_params)):
+            ev.args[i][...] = val
+
+    def rollout(self, xs_bar: np.ndarray, ws_bar: np.ndarray, k: np.ndarray, K: np.ndarray,
+                alpha: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Closed-loop rollout w = clamp(ws_bar + alpha k + K (x - xs_bar)).
+
+        Returns xs (T+1, n), ws (T, m), total cost (fresh arrays).
+        """
+        a = self._roll.args
+        a[1][...] = xs_bar[:-1]
+        a[2][...] = ws_bar
+        a[3][...] = k
+        a[4][...] = K
+        a[5][...] = alpha
+        X, W, L = self._roll()
+        xs = np.empty((self.ocp.T + 1, self.ocp.model.n))
+        xs[0] = self.ocp.x0
+        xs[1:] = X
+        self._term.args[0][...] = xs[-1]
+        lT = self._term()[0][0]
+        return xs, W.copy(), float(L.sum() + lT)
+
+    def simulate(self, ws: np.ndarray) -> tuple[np.ndarray, np.ndarray, float]:
+        """Open-loop rollout of controls ws (T, m), clamped to the bounds."""
+        T, n, m = self.ocp.T, self.ocp.model.n, self.ocp.model.m
+        return self.rollout(np.zeros((T + 1, n)), ws, np.zeros((T, m)), np.zeros((T, m, n)), 0.0)
+
+    def derivatives(self, xs: np.ndarray, ws: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Knot derivatives (T, S) and terminal derivatives (1 + n + n*n,); views of work arrays."""
+        self._diff.args[0][...] = xs[:-1]
+        self._diff.args[1][...] = ws
+        self._term.args[0][...] = xs[-1]
+        return self._diff()[0], self._term()[0]

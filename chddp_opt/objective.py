@@ -4,9 +4,11 @@ One objective serves every method (CHDDP, KDRRT, MIQP) so that their costs compa
 
     J = sum_t w_u |(u_t - c) / s|^2  +  w_goal sum_i phi_1((x_T - x_goal)_i / tol_i)
 
-``c`` and ``s`` are the centre and half-range of the control box (1 where a bound is infinite),
-``tol`` the goal tolerance, ``phi_1`` the pseudo-Huber function, and angle errors are wrapped.
-Term names: ``control`` and ``goal``.
+``c`` is the least-effort control of the box (the point of [lo, hi] nearest 0) and ``s`` the
+largest distance from ``c`` to a bound (``c = 0``, ``s = 1`` where a bound is infinite): for a
+symmetric box [-a, a] that is |u / a|^2, for [0, v_max] |u / v_max|^2, and it moves continuously
+with the bounds. ``tol`` is the goal tolerance, ``phi_1`` the pseudo-Huber function, and angle
+errors are wrapped. Term names: ``control`` and ``goal``.
 """
 
 from __future__ import annotations
@@ -31,16 +33,16 @@ class ObjectiveWeights:
 
 
 def control_scale(system: HybridSystem) -> tuple[np.ndarray, np.ndarray]:
-    """Centre and half-range (m,) of the control box shared by all modes (1 where unbounded)."""
+    """Centre c and scale s (m,) of the control cost (see the module docstring).
+
+    Bounds are the box shared by all modes; c = clip(0, lo, hi) and s = max(hi - c, c - lo), both
+    continuous in the bounds; c = 0 and s = 1 on a dimension with an infinite (or empty) box.
+    """
     lo, hi = np.max(system.lower, axis=0), np.min(system.upper, axis=0)
     finite = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
-    lo, hi = np.where(finite, lo, -1.0), np.where(finite, hi, 1.0)
-    centre = np.where(finite, (lo + hi) / 2, 0.0)
-    half = np.where(finite, (hi - lo) / 2, 1.0)
-    # one-sided boxes such as v in [0, v_max] penalise v itself, not its distance from v_max / 2
-    centre = np.where(finite & (lo == 0.0), 0.0, centre)
-    half = np.where(finite & (lo == 0.0), hi, half)
-    return centre, half
+    centre = np.where(finite, np.clip(0.0, np.where(finite, lo, 0.0), np.where(finite, hi, 0.0)), 0.0)
+    scale = np.where(finite, np.maximum(hi - centre, centre - lo), 1.0)
+    return centre, scale
 
 
 def control_cost(system: HybridSystem, u: ca.SX, weight: float) -> ca.SX:

@@ -26,7 +26,9 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
-__all__ = ["plot_solution", "animate_solution", "plot_history", "region_vertices",
+from .regions import polytope_vertices  # noqa: E402
+
+__all__ = ["plot_solution", "animate_solution", "plot_history",
            "OBSTACLE_COLOR", "REGION_COLOR", "SEED_COLOR", "START_COLOR", "GOAL_COLOR",
            "BACKGROUND_COLOR", "mode_color"]
 
@@ -71,44 +73,6 @@ def _obstacle_rings(obstacles: Sequence[Any] | None) -> list[np.ndarray]:
         else:
             rings.append(np.asarray(o, float).reshape(-1, 2))
     return rings
-
-
-def region_vertices(A: np.ndarray, b: np.ndarray,
-                    bounds: tuple[float, float, float, float] | None = None) -> np.ndarray | None:
-    """Vertices (k, 2), counter-clockwise, of the 2D polytope ``{x : A x <= b}``.
-
-    A is (r, 2), b is (r,). The polytope is clipped to ``bounds`` = (xmin, ymin, xmax, ymax) when
-    given (so unbounded regions still draw). The interior point for
-    ``scipy.spatial.HalfspaceIntersection`` is the Chebyshev centre (an LP). Returns None when the
-    polytope is empty or has no interior.
-    """
-    from scipy.optimize import linprog
-    from scipy.spatial import ConvexHull, HalfspaceIntersection
-
-    A = np.asarray(A, float).reshape(-1, 2)
-    b = np.asarray(b, float).reshape(-1)
-    if bounds is not None:
-        x0, y0, x1, y1 = bounds
-        A = np.vstack([A, [[-1, 0], [1, 0], [0, -1], [0, 1]]])
-        b = np.concatenate([b, [-x0, x1, -y0, y1]])
-    norms = np.linalg.norm(A, axis=1)
-    keep = norms > 1e-12
-    if np.any(~keep & (b < 0)):
-        return None  # 0 <= b violated: empty
-    A, b, norms = A[keep], b[keep], norms[keep]
-    # Chebyshev centre: max r s.t. A x + |a_i| r <= b, r >= 0
-    res = linprog(c=[0, 0, -1], A_ub=np.column_stack([A, norms]), b_ub=b,
-                  bounds=[(None, None), (None, None), (0, None)], method="highs")
-    if res.status != 0 or res.x[2] <= 1e-9:
-        return None
-    centre = res.x[:2]
-    try:
-        hs = HalfspaceIntersection(np.column_stack([A, -b]), centre)
-        pts = hs.intersections
-        hull = ConvexHull(pts)
-    except Exception:  # degenerate (qhull)
-        return None
-    return pts[hull.vertices]  # ConvexHull in 2D lists vertices counter-clockwise
 
 
 def _atomic_save(path: str | os.PathLike, write: Callable[[str], None]) -> str:
@@ -193,8 +157,10 @@ def _solution_figure(env_workspace: Workspace, obstacles, regions=None, seed_pat
 
     # regions (below obstacles so that obstacle pixels keep their colour)
     n_regions = 0
+    if regions is not None and hasattr(regions, "A"):  # a RegionSet
+        regions = list(zip(regions.A, regions.b))
     for A, b in regions or ():
-        verts = region_vertices(A, b, bounds)
+        verts = polytope_vertices(A, b, bounds)
         if verts is None:
             continue
         ax.add_patch(MplPolygon(verts, closed=True, facecolor=REGION_COLOR, edgecolor=REGION_COLOR,
@@ -277,8 +243,8 @@ def plot_solution(path: str | os.PathLike, env_workspace: Workspace, obstacles: 
         path: output PNG (written atomically; parent directories are created).
         env_workspace: ``((xmin, ymin), (xmax, ymax))`` or an object with ``.workspace``.
         obstacles: list of (k, 2) vertex arrays (or shapely polygons), drawn in ``OBSTACLE_COLOR``.
-        regions: list of ``(A (r, 2), b (r,))`` half-space pairs ``A x <= b``, drawn translucent
-            (clipped to the workspace).
+        regions: a :class:`~chddp_opt.regions.RegionSet` or a list of ``(A (r, 2), b (r,))``
+            half-space pairs ``A x <= b``, drawn translucent (clipped to the workspace).
         seed_paths: list of (N, 2) polylines, drawn dashed.
         xs: states (T+1, n); positions via ``system.config`` (first two columns without a system).
         modes: (T,) mode of each step; the segment xs[t] -> xs[t+1] gets ``mode_color(modes[t])``

@@ -1,47 +1,49 @@
-"""IRIS convex free-space regions (Drake), coverage and containment checks (SPEC section 5).
+"""Free space as convex regions: IRIS (Drake), the region set and its containment tests (SPEC 5).
 
-Each region is an HPolyhedron ``{x : A x <= b}`` in the plane. Regions are computed for the
-obstacles inflated by ``inflation`` (a safety margin; 0 is fine for the vertex test, which is exact
-for a convex footprint). Two stage-2 containment tests are offered:
+Each region is an HPolyhedron ``{x : A x <= b}`` in the plane. :class:`RegionSet` is the one
+implementation of everything asked of regions: membership of footprints (all vertices, or the
+circumradius disc), the region shared by consecutive knots, nearest regions, polygons, the padded
+half-space rows that stage 2 compiles, and extension by separating ("patch") regions. Stage 2,
+the plots and the MIQP all consume it.
 
-* vertex test (`footprints_in_regions`): a convex footprint lies in a convex region iff all of its
-  vertices do -- exact, no conservatism;
-* circle test (`circles_in_regions`): the centre lies in the region shrunk by the circumradius
-  (``A c <= b - r ||a_j||``) -- conservative, since the whole disk holding the footprint must fit.
-  It never accepts a footprint the vertex test rejects, and rejects many that fit.
+Regions are computed for the obstacles inflated by ``inflation`` (0 is fine for the vertex test,
+which is exact for a convex footprint). Two containment tests (:class:`RegionTest`):
+
+* ``VERTICES``: a convex footprint lies in a convex region iff all of its vertices do -- exact;
+* ``CIRCLE``: the centre lies in the region shrunk by the circumradius (``A c <= b - r ||a_j||``)
+  -- conservative: it never accepts a footprint the vertex test rejects, and rejects many that fit.
 """
 
 from __future__ import annotations
 
+import enum
 import hashlib
 import json
 import math
 import os
 import tempfile
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
+from functools import cached_property
 from pathlib import Path
 
 import numpy as np
 import shapely
-from scipy.optimize import linprog
-from scipy.spatial import ConvexHull, HalfspaceIntersection
 from shapely import Polygon
 from shapely.ops import unary_union
 
-from .environment import Environment
+from .environment import Environment, place_footprint
 
 __all__ = [
-    "Regions",
+    "RegionSet",
+    "RegionTest",
     "compute_regions",
+    "segment_regions",
+    "patch_regions",
+    "separating_region",
+    "polytope_vertices",
     "region_polygon",
     "convex_pieces",
-    "region_index_vertices",
-    "region_indices_vertices",
-    "footprints_in_regions",
-    "circles_in_regions",
-    "separating_region",
-    "with_regions",
 ]
 
 TOL = 1e-9
@@ -49,15 +51,24 @@ _MARGIN = 1e-7  # regions keep this distance from the inflated obstacles (IRIS i
 _CACHE_VERSION = "regions-v1"
 
 
+class RegionTest(enum.Enum):
+    """How a footprint is tested against a convex region (see the module docstring)."""
+
+    VERTICES = "vertices"
+    CIRCLE = "circle"
+
+
 @dataclass(frozen=True, eq=False)
-class Regions:
+class RegionSet:
     """Convex regions ``{x : A[i] x <= b[i]}``.
 
     A: tuple of (f_i, 2) arrays; b: tuple of (f_i,) arrays.
-    coverage: area(union of regions within the free space) / area(free space), in [0, 1].
+    coverage: area(union of the IRIS regions within the free space) / area(free space), in [0, 1].
     seconds: wall time of the IRIS computation (the original one when loaded from the cache).
     inflation: obstacle inflation the regions were computed for.
     from_cache: True when loaded from the disk cache.
+    n_iris: how many of the regions come from IRIS; the rest are separating regions added by
+        :func:`patch_regions`.
     """
 
     A: tuple[np.ndarray, ...]
@@ -66,42 +77,152 @@ class Regions:
     seconds: float
     inflation: float
     from_cache: bool = False
+    n_iris: int = -1
+
+    def __post_init__(self):
+        if self.n_iris < 0:
+            object.__setattr__(self, "n_iris", len(self.A))
 
     def __len__(self) -> int:
         return len(self.A)
 
+    def polygon(self, i: int) -> Polygon:
+        """Region i as a shapely Polygon (empty for a degenerate region)."""
+        return region_polygon(self.A[i], self.b[i])
+
     def polygons(self) -> list[Polygon]:
-        """Regions as shapely Polygons (empty Polygon for a degenerate region)."""
-        return [region_polygon(a, bb) for a, bb in zip(self.A, self.b)]
+        return [self.polygon(i) for i in range(len(self))]
+
+    @cached_property
+    def _stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        sizes = np.array([len(bb) for bb in self.b], dtype=int)
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
+        A = np.vstack(self.A) if len(self) else np.zeros((0, 2))
+        b = np.concatenate(self.b) if len(self) else np.zeros(0)
+        return A, b, starts, np.linalg.norm(A, axis=1)
 
     def stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """All rows stacked: A (F, 2), b (F,), starts (R,) = first row of each region."""
-        sizes = np.array([len(bb) for bb in self.b], dtype=int)
-        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)
-        return np.vstack(self.A), np.concatenate(self.b), starts
+        return self._stacked[:3]
+
+    # -- membership ----------------------------------------------------------------------------
+    def vertex_membership(self, verts: np.ndarray, tol: float = TOL) -> np.ndarray:
+        """verts (N, k, 2) -> (N, R) bool: all k vertices of row n inside region r."""
+        verts = np.asarray(verts, float)
+        if verts.ndim == 2:
+            verts = verts[None]
+        if len(self) == 0:
+            return np.zeros((len(verts), 0), bool)
+        A, b, starts, _ = self._stacked
+        viol = np.max(verts @ A.T - b, axis=1)  # (N, F): worst vertex per face
+        return np.maximum.reduceat(viol, starts, axis=1) <= tol
+
+    def disc_membership(self, centres: np.ndarray, radius: float, tol: float = TOL) -> np.ndarray:
+        """centres (N, 2) -> (N, R) bool: the disc of ``radius`` about the centre lies in region r,
+        i.e. ``A c <= b - radius ||A_row||`` (the circumradius-inflation test)."""
+        c = np.asarray(centres, float).reshape(-1, 2)
+        if len(self) == 0:
+            return np.zeros((len(c), 0), bool)
+        A, b, starts, norms = self._stacked
+        viol = c @ A.T - (b - radius * norms)
+        return np.maximum.reduceat(viol, starts, axis=1) <= tol
+
+    def membership(self, poses: np.ndarray, footprint: np.ndarray | None,
+                   test: RegionTest = RegionTest.VERTICES) -> np.ndarray:
+        """(N, R) bool for poses (N, 3) of a footprint (k, 2), or of a point (None)."""
+        poses = np.asarray(poses, float).reshape(-1, 3)
+        if RegionTest(test) is RegionTest.CIRCLE:
+            radius = 0.0 if footprint is None else float(np.max(np.linalg.norm(footprint, axis=1)))
+            return self.disc_membership(poses[:, :2], radius)
+        return self.vertex_membership(place_footprint(footprint, poses))
+
+    def first_containing(self, verts: np.ndarray, tol: float = TOL) -> np.ndarray:
+        """For verts (N, k, 2): index (N,) of the first region holding all k vertices, or -1."""
+        M = self.vertex_membership(verts, tol)
+        return np.where(M.any(axis=1), np.argmax(M, axis=1), -1) if M.size else np.full(len(M), -1)
+
+    def nearest(self, points: np.ndarray) -> np.ndarray:
+        """Per point (N, 2): index of the region with the smallest worst-face distance outside."""
+        A, b, starts, norms = self._stacked
+        dist = (np.asarray(points, float).reshape(-1, 2) @ A.T - b) / norms
+        return np.argmin(np.maximum.reduceat(dist, starts, axis=1), axis=1)
+
+    # -- data for stage 2 and the MIQP --------------------------------------------------------
+    def padded(self, index: np.ndarray, faces: int, margin: float = 0.0) -> np.ndarray:
+        """Rows (N, 3 faces) ``[A (faces x 2, row-major) | b (faces)]`` of region index[n], padded
+        with inactive rows ``0 v - 1 <= 0``; b is lowered by ``margin``. A region with more than
+        ``faces`` faces keeps the ones nearest its centroid."""
+        index = np.asarray(index, int)
+        rows = np.zeros((len(index), 3 * faces))
+        rows[:, 2 * faces:] = 1.0
+        for i in np.unique(index):
+            A, b = self.A[i], self.b[i] - margin
+            if len(b) > faces:
+                centre = np.asarray(region_polygon(A, b).centroid.coords[0])
+                keep = np.argsort((b - A @ centre) / np.linalg.norm(A, axis=1))[:faces]
+                A, b = A[keep], b[keep]
+            row = np.zeros(3 * faces)
+            row[2 * faces:] = 1.0
+            row[:2 * len(b)] = A.ravel()
+            row[2 * faces:2 * faces + len(b)] = b
+            rows[index == i] = row
+        return rows
+
+    def extended(self, A_new, b_new) -> "RegionSet":
+        """This set plus extra (A, b) regions (coverage stays the IRIS one)."""
+        return replace(self, A=self.A + tuple(A_new), b=self.b + tuple(b_new), n_iris=self.n_iris)
+
+
+def segment_regions(M: np.ndarray) -> np.ndarray:
+    """From knot membership M (T+1, R): (T,) a region holding both knots t and t+1, or -1.
+
+    Where several do, the one the next segment uses is kept (fewer region changes).
+    """
+    both = M[:-1] & M[1:]
+    out = np.where(both.any(axis=1), np.argmax(both, axis=1), -1) if both.size else np.full(len(both), -1)
+    for t in range(len(out) - 2, -1, -1):
+        if out[t + 1] >= 0 and both[t, out[t + 1]]:
+            out[t] = out[t + 1]
+    return out
 
 
 # ---------------------------------------------------------------------------- geometry helpers
+def polytope_vertices(A: np.ndarray, b: np.ndarray,
+                      bounds: tuple[float, float, float, float] | None = None) -> np.ndarray | None:
+    """Vertices (k, 2), counter-clockwise, of the 2-D polytope ``{x : A x <= b}``, or None when
+    it is empty or has no interior. ``bounds`` = (xmin, ymin, xmax, ymax) clips it (so unbounded
+    polyhedra still give vertices). Interior point: the Chebyshev centre (an LP)."""
+    from scipy.optimize import linprog
+    from scipy.spatial import ConvexHull, HalfspaceIntersection
+
+    A = np.asarray(A, float).reshape(-1, 2)
+    b = np.asarray(b, float).reshape(-1)
+    if bounds is not None:
+        x0, y0, x1, y1 = bounds
+        A = np.vstack([A, [[-1, 0], [1, 0], [0, -1], [0, 1]]])
+        b = np.concatenate([b, [-x0, x1, -y0, y1]])
+    norms = np.linalg.norm(A, axis=1)
+    keep = norms > 1e-12
+    if np.any(~keep & (b < 0)):
+        return None  # 0 <= b violated: empty
+    A, b, norms = A[keep], b[keep], norms[keep]
+    res = linprog(c=[0, 0, -1], A_ub=np.column_stack([A, norms]), b_ub=b,
+                  bounds=[(None, None), (None, None), (0, None)], method="highs")
+    if res.status != 0 or res.x[2] <= 1e-12:
+        return None
+    try:
+        hs = HalfspaceIntersection(np.column_stack([A, -b]), res.x[:2])
+        pts = hs.intersections
+        hull = ConvexHull(pts)
+    except Exception:  # degenerate (qhull)
+        return None
+    return pts[hull.vertices]  # ConvexHull in 2-D lists vertices counter-clockwise
+
+
 def region_polygon(A: np.ndarray, b: np.ndarray) -> Polygon:
     """Polygon of the bounded 2-D polyhedron {x : A x <= b} (empty if it has no interior)."""
-    A = np.asarray(A, float)
-    b = np.asarray(b, float)
-    norms = np.linalg.norm(A, axis=1)
-    # Chebyshev centre: an interior point for the half-space intersection
-    res = linprog(
-        c=[0.0, 0.0, -1.0],
-        A_ub=np.hstack([A, norms[:, None]]),
-        b_ub=b,
-        bounds=[(None, None), (None, None), (0.0, None)],
-        method="highs",
-    )
-    if res.status != 0 or res.x[2] <= 1e-12:
-        return Polygon()
-    c = res.x[:2]
-    hs = HalfspaceIntersection(np.hstack([A, -b[:, None]]), c)
-    pts = hs.intersections
-    hull = ConvexHull(pts)
-    return Polygon(pts[hull.vertices])
+    v = polytope_vertices(A, b)
+    return Polygon() if v is None else Polygon(v)
 
 
 def _is_convex(p: Polygon) -> bool:
@@ -191,11 +312,11 @@ def _cache_key(env: Environment, inflation, seed_points, coverage_target, max_re
     return h.hexdigest()
 
 
-def _load(path: Path) -> Regions | None:
+def _load(path: Path) -> RegionSet | None:
     try:
         with np.load(path) as z:
             n = int(z["n"])
-            return Regions(
+            return RegionSet(
                 A=tuple(np.array(z[f"A{i}"]) for i in range(n)),
                 b=tuple(np.array(z[f"b{i}"]) for i in range(n)),
                 coverage=float(z["coverage"]),
@@ -207,7 +328,7 @@ def _load(path: Path) -> Regions | None:
         return None
 
 
-def _save(path: Path, reg: Regions) -> None:
+def _save(path: Path, reg: RegionSet) -> None:
     arrays = {f"A{i}": a for i, a in enumerate(reg.A)}
     arrays.update({f"b{i}": bb for i, bb in enumerate(reg.b)})
     path.parent.mkdir(parents=True, exist_ok=True)
@@ -231,7 +352,7 @@ def compute_regions(
     max_regions: int = 30,
     seed: int = 0,
     cache_dir: str | os.PathLike | None = None,
-) -> Regions:
+) -> RegionSet:
     """Cover the free space of the obstacles inflated by ``inflation`` with IRIS regions.
 
     env: environment; inflation: obstacle inflation (>= 0).
@@ -340,7 +461,7 @@ def compute_regions(
     # coverage from the regions only (the failure markers are not regions)
     union = unary_union(polys) if polys else Polygon()
     cov = float(shapely.intersection(union, free).area / free_area) if polys else 0.0
-    reg = Regions(tuple(A_list), tuple(b_list), cov, time.perf_counter() - t0, float(inflation))
+    reg = RegionSet(tuple(A_list), tuple(b_list), cov, time.perf_counter() - t0, float(inflation))
     if path is not None:
         _save(path, reg)
     return reg
@@ -387,47 +508,32 @@ def separating_region(env: Environment, shape: Polygon, margin: float = _MARGIN
     return A[active], b[active]
 
 
-def with_regions(regions: Regions, A_new, b_new) -> Regions:
-    """``regions`` plus extra (A, b) regions (coverage is left as computed by IRIS)."""
-    return Regions(regions.A + tuple(A_new), regions.b + tuple(b_new), regions.coverage, regions.seconds,
-                   regions.inflation, regions.from_cache)
+def patch_regions(regions: RegionSet, env: Environment, verts: np.ndarray, seg: np.ndarray
+                  ) -> RegionSet | None:
+    """``regions`` plus separating regions that cover every segment with ``seg[t] < 0``.
 
-
-# ---------------------------------------------------------------------------- containment tests
-def region_indices_vertices(regions: Regions, verts: np.ndarray, tol: float = TOL) -> np.ndarray:
-    """For verts (N, k, 2): index (N,) of the first region holding all k vertices of row n, or -1."""
-    verts = np.asarray(verts, dtype=float)
-    if verts.ndim == 2:
-        verts = verts[None]
-    n = verts.shape[0]
-    if len(regions) == 0:
-        return np.full(n, -1, dtype=int)
-    A, b, starts = regions.stacked()
-    viol = np.max(verts @ A.T - b, axis=1)                  # (N, F): worst vertex per face
-    worst = np.maximum.reduceat(viol, starts, axis=1)       # (N, R): worst face per region
-    inside = worst <= tol
-    return np.where(inside.any(axis=1), np.argmax(inside, axis=1), -1)
-
-
-def region_index_vertices(regions: Regions, vertices: np.ndarray, tol: float = TOL) -> int:
-    """Index of a region containing all the (k, 2) vertices (the exact test for a convex
-    footprint), or -1."""
-    return int(region_indices_vertices(regions, np.asarray(vertices, float)[None], tol)[0])
-
-
-def footprints_in_regions(regions: Regions, verts: np.ndarray, tol: float = TOL) -> np.ndarray:
-    """verts (N, k, 2) -> (N,) bool: footprint n lies entirely in some region (vertex test)."""
-    return region_indices_vertices(regions, verts, tol) >= 0
-
-
-def circles_in_regions(regions: Regions, centres: np.ndarray, radius: float,
-                       tol: float = TOL) -> np.ndarray:
-    """centres (N, 2) -> (N,) bool: the disk of ``radius`` about the centre lies in some region,
-    i.e. ``A c <= b - radius * ||A_row||`` for one region (the circumradius-inflation test)."""
-    c = np.asarray(centres, dtype=float).reshape(-1, 2)
-    if len(regions) == 0:
-        return np.zeros(len(c), dtype=bool)
-    A, b, starts = regions.stacked()
-    viol = c @ A.T - (b - radius * np.linalg.norm(A, axis=1))   # (N, F)
-    worst = np.maximum.reduceat(viol, starts, axis=1)            # (N, R)
-    return (worst <= tol).any(axis=1)
+    verts: (T+1, k, 2) footprint vertices at the knots; seg: (T,) from :func:`segment_regions`.
+    Runs of uncovered segments are covered greedily: one region holds the convex hull of as many
+    consecutive footprints as stays collision free (a cheap shapely test), then is built once.
+    Returns None when some footprints cannot be covered (they collide).
+    """
+    new_A, new_b = [], []
+    t, T = 0, len(seg)
+    box, obstacles = env.workspace_box, env.obstacle_union()
+    while t < T:
+        if seg[t] >= 0:
+            t += 1
+            continue
+        hull, end = None, t + 1
+        while end <= T:
+            h = shapely.MultiPoint(verts[t:end + 1].reshape(-1, 2)).convex_hull
+            if h.geom_type != "Polygon" or not box.covers(h) or obstacles.intersects(h):
+                break
+            hull, end = h, end + 1
+        region = None if hull is None else separating_region(env, hull)
+        if region is None:
+            return None
+        new_A.append(region[0])
+        new_b.append(region[1])
+        t = end - 1  # segments t .. end-2 are now covered
+    return regions.extended(new_A, new_b) if new_A else regions

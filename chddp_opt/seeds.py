@@ -23,8 +23,9 @@ import shapely
 from shapely import Polygon
 
 from .environment import Environment, buffer_outer
+from .paths import polyline_length
 
-__all__ = ["SeedPath", "homotopy_paths", "rrt_path", "resample", "winding_angles", "path_is_free"]
+__all__ = ["SeedPath", "homotopy_paths", "rrt_path", "winding_angles", "path_is_free"]
 
 _SIG_DECIMALS = 3
 
@@ -42,10 +43,6 @@ class SeedPath:
     length: float
     signature: tuple[float, ...]
     source: str
-
-
-def _length(points: np.ndarray) -> float:
-    return float(np.sum(np.linalg.norm(np.diff(points, axis=0), axis=1))) if len(points) > 1 else 0.0
 
 
 def _reference_points(env: Environment, inflation: float) -> np.ndarray:
@@ -84,14 +81,16 @@ def _sig_key(h: np.ndarray) -> tuple[float, ...]:
     return tuple(np.round(h, _SIG_DECIMALS).tolist())
 
 
-def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int = 3) -> list[SeedPath]:
+def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int = 3,
+                   max_pops: int = 200_000) -> list[SeedPath]:
     """Up to k shortest paths from start_xy (2,) to goal_xy (2,) in distinct homotopy classes.
 
     Visibility graph (networkx) over the vertices of the obstacles inflated slightly more than
     ``inflation`` (so that edges along an inflated boundary clear it), edges between mutually
     visible nodes; then A* over (vertex, h-signature) states, which reaches the goal once per
     homotopy class in order of length. Returned shortest first, each collision free against the
-    obstacles inflated by ``inflation``. Raises ValueError if start or goal is not free.
+    obstacles inflated by ``inflation``. ``max_pops`` bounds the search (states expanded), so a
+    problem with very many classes still ends. Raises ValueError if start or goal is not free.
     """
     s = np.asarray(start_xy, float).reshape(2)
     g = np.asarray(goal_xy, float).reshape(2)
@@ -154,7 +153,6 @@ def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int
     closed: set[tuple] = set()
     found: list[SeedPath] = []
     found_keys: set[tuple] = set()
-    max_pops = 200000
     pops = 0
     while open_heap and len(found) < k and pops < max_pops:
         f, cost, _, v, h, path = heapq.heappop(open_heap)
@@ -169,7 +167,7 @@ def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int
                 pts = nodes[list(path)]
                 if path_is_free(env, pts, inflation):
                     found_keys.add(sig)
-                    found.append(SeedPath(pts.copy(), _length(pts), sig, "visibility"))
+                    found.append(SeedPath(pts.copy(), polyline_length(pts), sig, "visibility"))
             continue  # paths through the goal are never shorter in another class
         for u in G.neighbors(v):
             if u in path:  # simple paths only in the graph; a class that needs loops is long
@@ -262,20 +260,4 @@ def _rrt(env, start_xy, goal_xy, inflation, time_limit, ob, og) -> SeedPath | No
         if not path_is_free(env, pts, inflation):
             return None
     sig = _sig_key(winding_angles(pts, _reference_points(env, inflation)))
-    return SeedPath(pts, _length(pts), sig, "rrt")
-
-
-def resample(points: np.ndarray, n: int) -> np.ndarray:
-    """Resample the polyline points (N, 2) at n points (n, 2) equally spaced in arc length
-    (end points kept). A zero-length polyline gives n copies of its first point."""
-    pts = np.asarray(points, float).reshape(-1, 2)
-    if n <= 0:
-        return np.zeros((0, 2))
-    if len(pts) == 1 or n == 1:
-        return np.repeat(pts[:1], n, axis=0)
-    seg = np.linalg.norm(np.diff(pts, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
-    if s[-1] <= 0.0:
-        return np.repeat(pts[:1], n, axis=0)
-    t = np.linspace(0.0, s[-1], n)
-    return np.stack([np.interp(t, s, pts[:, 0]), np.interp(t, s, pts[:, 1])], axis=1)
+    return SeedPath(pts, polyline_length(pts), sig, "rrt")

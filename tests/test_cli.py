@@ -28,8 +28,8 @@ PROBLEMS = ROOT / "problems"
 BOX_EASY = PROBLEMS / "box_easy.yaml"
 
 TOP_FIELDS = ("problem", "method", "seed", "status", "success", "cost", "cost_terms", "reached_goal",
-              "goal_error", "collision_free", "min_clearance", "mode_switches", "horizon", "dt",
-              "timings", "iterations", "trajectory")
+              "goal_error", "collision_free", "min_clearance", "mode_switches", "shortest_segment",
+              "horizon", "dt", "stages", "timings", "iterations", "trajectory")
 TIMING_FIELDS = ("regions", "seed", "stage1", "stage2", "total")
 
 
@@ -141,6 +141,16 @@ def test_result_json_has_every_spec_field(run_record):
     assert set(rec["iterations"]) >= {"stage1", "stage2"}
     assert all(isinstance(rec["iterations"][k], int) and rec["iterations"][k] >= 0
                for k in ("stage1", "stage2"))
+    for name in ("stage1", "stage2"):  # per-stage status records (enum names)
+        st = rec["stages"][name]
+        assert st["status"] in ("converged", "max_iterations", "no_progress", "regularisation_limit",
+                                "not_one_hot", "restoration_failed", "skipped")
+        assert st["iterations"] == rec["iterations"][name]
+    assert isinstance(rec["stages"]["stage1"]["one_hot"], bool)
+    modes = rec["trajectory"]["mode"]
+    runs = np.diff(np.flatnonzero(np.r_[True, np.diff(modes) != 0, True]))
+    assert rec["shortest_segment"] == int(runs.min())
+    assert rec["mode_switches"] == len(runs) - 1
     traj = rec["trajectory"]
     T = rec["horizon"]
     if problem.horizon is not None:

@@ -4,7 +4,7 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from chddp_opt.ddp import DDPOptions, HistoryCallback, Status, _qp, solve_ddp
+from chddp_opt.ddp import QP_OK, DDPOptions, HistoryCallback, Status, _qp, solve_ddp
 from chddp_opt.models import OCP, build_model
 from chddp_opt.objective import ObjectiveWeights, control_cost, fixed_mode_ocp, goal_cost
 from chddp_opt.systems import make_system
@@ -126,10 +126,13 @@ def _brute_force_qp(H, g, lo, hi, a):
     return best, best_val
 
 
-@pytest.mark.parametrize("seed", range(20))
+@pytest.mark.parametrize("seed", range(40))
 def test_knot_qp_matches_brute_force(seed):
+    """Random QPs; odd seeds start p at or next to a vertex of the simplex (every p entry at a
+    bound: the degenerate case in which the equality's multiplier is not fixed by the free set),
+    with stage-1-like gradients (large and nearly equal on p)."""
     rng = np.random.default_rng(seed)
-    m_u, na = 2, 3
+    m_u, na = 2, 3 + seed % 2
     m = m_u + na
     A = rng.normal(size=(m, m))
     H = A @ A.T + 0.1 * np.eye(m)
@@ -137,15 +140,88 @@ def test_knot_qp_matches_brute_force(seed):
     p = rng.dirichlet(np.ones(na))
     p[rng.integers(na)] = 0.0
     p /= p.sum()
+    if seed % 2:
+        p = np.zeros(na)
+        p[rng.integers(na)] = 1.0
+        if seed % 4 == 1:  # two entries sharing the mass, the rest at zero
+            p[:2] = [0.5, 0.5] if p[0] == 1.0 or p[1] == 1.0 else p[:2]
+            p /= p.sum()
+        g[m_u:] = -650.0 + rng.normal(size=na)
+        H[m_u:, m_u:] += 3.0
     lo = np.concatenate([rng.uniform(-1, -0.01, m_u), -p])
     hi = np.concatenate([rng.uniform(0.01, 1, m_u), 1 - p])
     a = np.concatenate([np.zeros(m_u), np.ones(na)])
     d, K, free = np.zeros(m), np.zeros((m, 3)), np.zeros(m, np.bool_)
     Qux = rng.normal(size=(m, 3))
     ws = [np.zeros((m, m)), np.zeros((m, m)), np.zeros(m), np.zeros(m), np.zeros(m)]
-    assert _qp(H, g, lo, hi, a, Qux, d, K, free, *ws, 100)
+    assert _qp(H, g, lo, hi, a, Qux, d, K, free, *ws, 100) == QP_OK
     ref, ref_val = _brute_force_qp(H, g, lo, hi, a)
     assert 0.5 * d @ H @ d + g @ d == pytest.approx(ref_val, abs=1e-9)
     assert abs(a @ d) < 1e-12 and np.all(d >= lo - 1e-12) and np.all(d <= hi + 1e-12)
     assert np.all(K[~free] == 0.0)
     assert np.allclose(a @ K, 0.0)  # gains keep p on the simplex
+
+
+def test_gains_are_computed_on_the_returned_trajectory():
+    """Cut after 2 iterations: the returned (k, K) equal a fresh backward pass about (xs, ws)."""
+    from chddp_opt.ddp import final_gains
+
+    s = make_system("box_pushing")
+    T = 60
+    ocp = fixed_mode_ocp(s, np.zeros(3), np.array([1.0, 0.5, 0.3]), np.full(3, 0.1), np.zeros(T, int))
+    res = solve_ddp(ocp, np.tile([0.25, 0.0], (T, 1)), DDPOptions(max_iter=2))
+    assert res.status is Status.MAX_ITERATIONS and res.iterations == 2 and res.reason
+    k, K, free = final_gains(ocp.create_data(), res.xs, res.ws, np.zeros(2), DDPOptions().mu_min, DDPOptions())
+    np.testing.assert_allclose(res.K, K, rtol=1e-9, atol=1e-12)
+    np.testing.assert_array_equal(res.free, free)
+    assert np.any(res.K != 0)
+
+
+def test_one_ocp_solved_by_two_threads_at_once():
+    """Work arrays belong to the solve (OCP.create_data): concurrent solves of one OCP agree with
+    a sequential solve."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    s = make_system("box_pushing")
+    T = 120
+    ocp = fixed_mode_ocp(s, np.zeros(3), np.array([2.0, 1.0, 0.5]), np.full(3, 0.1), np.zeros(T, int))
+    ws0 = np.tile([0.25, 0.0], (T, 1))
+    ref = solve_ddp(ocp, ws0)
+    with ThreadPoolExecutor(4) as pool:
+        outs = list(pool.map(lambda _: solve_ddp(ocp, ws0), range(4)))
+    for r in outs:
+        assert r.cost == ref.cost
+        np.testing.assert_array_equal(r.ws, ref.ws)
+
+
+def test_models_are_cached_by_system_value():
+    """Two systems with equal values share one compiled model; a different value does not."""
+    from chddp_opt.objective import fixed_mode_model
+    from chddp_opt.systems.box_pushing import box_pushing
+
+    a, b = box_pushing(width=0.5), box_pushing(width=0.5)  # two objects, one value
+    assert a is not b and a == b and hash(a) == hash(b)
+    assert fixed_mode_model(a) is fixed_mode_model(b)
+    c = box_pushing(width=0.6)
+    assert c != a and fixed_mode_model(c) is not fixed_mode_model(a)
+    assert make_system("box_pushing", {"width": 0.5}) is make_system("box_pushing", {"width": 0.5})
+
+
+def test_control_cost_is_continuous_in_the_bounds():
+    """Bounds [0, 1] and [1e-6, 1] give (nearly) the same objective; SPEC 4's one objective."""
+    import casadi as ca
+
+    from chddp_opt.objective import control_scale
+    from chddp_opt.systems import HybridSystem
+
+    def system(lo):
+        x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
+        return HybridSystem("line", x, u, [u], lower=[lo], upper=[1.0], pose=(0, 0, None))
+
+    values = []
+    for lo in (0.0, 1e-6, -1e-6, -1.0, 0.3):
+        c, sc = control_scale(system(lo))
+        values.append(((0.7 - c[0]) / sc[0]) ** 2)
+    assert abs(values[0] - values[1]) < 1e-5 and abs(values[0] - values[2]) < 1e-5
+    assert values[3] == pytest.approx(0.49)  # symmetric box: |u / 1|^2
+    assert values[4] == pytest.approx((0.4 / 0.7) ** 2)  # least-effort point 0.3, scale 0.7

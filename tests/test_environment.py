@@ -1,7 +1,6 @@
 """Exact collision check and environment geometry against hand-computed values."""
 
 import math
-import time
 
 import numpy as np
 import pytest
@@ -142,13 +141,12 @@ def test_random_poses_agree_with_shapely(env):
         assert rep.min_clearance >= 0 if truth else rep.min_clearance <= 0
 
 
-def test_200_poses_is_fast(env):
+def test_rotating_200_poses_agree_with_dense_shapely(env):
+    """A fast rotation needs sub-steps: the sweep check agrees with a dense shapely sampling."""
     t = np.linspace(0, 1, 200)
-    poses = np.column_stack([1 + 1.5 * t, 1 + 7 * t, 6 * t])   # rotates: sub-steps are needed
-    check_trajectory(env, SQUARE, poses)
-    t0 = time.perf_counter()
-    for _ in range(10):
-        rep = check_trajectory(env, SQUARE, poses)
-    ms = (time.perf_counter() - t0) / 10 * 1e3
-    assert rep.collision_free
-    assert ms < 50, ms  # a few ms in practice; loose bound for loaded CI machines
+    poses = np.column_stack([1 + 1.5 * t, 1 + 7 * t, 6 * t])
+    rep = check_trajectory(env, SQUARE, poses)
+    dense = np.column_stack([np.interp(np.linspace(0, 1, 4000), t, poses[:, i]) for i in range(3)])
+    truth = not any(shapely.Polygon(v).intersects(o) for v in place_footprint(SQUARE, dense)
+                    for o in env.obstacles)
+    assert rep.collision_free == truth

@@ -12,12 +12,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chddp_opt import chddp as chddp_mod
-from chddp_opt.chddp import SolveOptions, solve
+from chddp_opt import stage2 as stage2_mod
 from chddp_opt.environment import check_trajectory, place_footprint
 from chddp_opt.objective import evaluate
+from chddp_opt.pipeline import SolveOptions, solve
 from chddp_opt.problem import Problem, load_problem, random_problem
-from chddp_opt.regions import circles_in_regions, footprints_in_regions
+from chddp_opt.stage2 import Stage2Options
 
 PROBLEMS = Path(__file__).resolve().parents[1] / "problems"
 SHIPPED = sorted(PROBLEMS.glob("*.yaml"))
@@ -42,7 +42,8 @@ def solved(iris_cache):
         key = (Path(path).stem, region_test)
         if key not in cache:
             problem = load_problem(path)
-            cache[key] = problem, solve(problem, SolveOptions(cache_dir=iris_cache, region_test=region_test))
+            opts = SolveOptions(cache_dir=iris_cache, stage2=Stage2Options(region_test=region_test))
+            cache[key] = problem, solve(problem, opts)
         return cache[key]
 
     return get
@@ -128,7 +129,7 @@ def stage2_records(iris_cache):
     """Solve with ``solve_ddp`` wrapped so that the stage-2 run's initial controls and every
     accepted trial (xs, ws) are recorded: {name: (problem, result, [records per stage-2 run])}."""
     out = {}
-    real = chddp_mod.solve_ddp
+    real = stage2_mod.solve_ddp
     for path in STAGE2_PROBLEMS:
         runs: list[dict] = []
 
@@ -149,7 +150,7 @@ def stage2_records(iris_cache):
             return res
 
         mp = pytest.MonkeyPatch()
-        mp.setattr(chddp_mod, "solve_ddp", spy)
+        mp.setattr(stage2_mod, "solve_ddp", spy)
         try:
             problem = load_problem(path)
             result = solve(problem, SolveOptions(cache_dir=iris_cache))
@@ -163,14 +164,14 @@ def stage2_records(iris_cache):
 def test_stage2_never_increases_objective(stage2_records, name):
     problem, result, runs = stage2_records[name]
     system = problem.make_system()
-    ran = [c for c in result.candidates if c.stage2 is not None]
+    ran = [c for c in result.candidates if c.stage2.ddp is not None]
     assert ran, f"{name}: stage 2 ran on no candidate"
     assert len(runs) == len(ran)
     for c, rec in zip(ran, runs):
-        assert rec["result"] is c.stage2
+        assert rec["result"] is c.stage2.ddp
         args = (system, problem.start, problem.goal, problem.goal_tolerance)
         j0, _ = evaluate(*args, rec["ws0"], c.modes)
-        j1, _ = evaluate(*args, c.stage2.ws, c.modes)
+        j1, _ = evaluate(*args, c.stage2.ddp.ws, c.modes)
         assert j1 <= j0 + 1e-9 * max(1.0, abs(j0)), f"{name}: stage 2 raised the objective {j0} -> {j1}"
         if c.origin == "stage 2":
             assert c.cost == pytest.approx(j1, rel=1e-12)
@@ -178,9 +179,9 @@ def test_stage2_never_increases_objective(stage2_records, name):
             assert c.success and c.cost <= j1
         # the stage-2 output is the stage-2 start or one of its accepted (checked) iterates
         if rec["accepted"]:
-            np.testing.assert_allclose(c.stage2.ws, rec["accepted"][-1][1], atol=1e-12)
+            np.testing.assert_allclose(c.stage2.ddp.ws, rec["accepted"][-1][1], atol=1e-12)
         else:
-            np.testing.assert_allclose(c.stage2.ws, rec["ws0"], atol=1e-12)
+            np.testing.assert_allclose(c.stage2.ddp.ws, rec["ws0"], atol=1e-12)
 
 
 @pytest.mark.parametrize("name", [p.stem for p in STAGE2_PROBLEMS])
@@ -190,7 +191,7 @@ def test_stage2_iterates_collision_free(stage2_records, name):
     env = problem.environment()
     n_checked = 0
     for c in result.candidates:
-        if c.stage2 is None:
+        if c.stage2.ddp is None:
             assert c.stage2_iterates == ()
             continue
         assert len(c.stage2_iterates) >= 1
@@ -200,11 +201,11 @@ def test_stage2_iterates_collision_free(stage2_records, name):
             assert rep.collision_free, f"{name}: stage-2 iterate {k} collides at pose {rep.first_collision}"
             n_checked += 1
         # the stage-2 trajectory is the last accepted iterate (re-simulated)
-        np.testing.assert_allclose(c.stage2.xs, c.stage2_iterates[-1], atol=1e-6)
+        np.testing.assert_allclose(c.stage2.ddp.xs, c.stage2_iterates[-1], atol=1e-6)
     # the iterates handed to accept() are true rollouts of their controls and collision free
     for rec in runs:
         for xs, ws in rec["accepted"]:
-            modes = next(c.modes for c in result.candidates if c.stage2 is rec["result"])
+            modes = next(c.modes for c in result.candidates if c.stage2.ddp is rec["result"])
             np.testing.assert_allclose(system.rollout(problem.start, ws, modes), xs, atol=1e-8)
     assert n_checked >= 2
 
@@ -256,12 +257,13 @@ def test_vertex_test_accepts_all_that_circle_test_accepts(solved, record_propert
         for test in ("vertices", "circle"):
             problem, result = solved(path, test)
             system = problem.make_system()
-            trajs = [c.xs for c in result.candidates] + [x for c in result.candidates for x in c.stage2_iterates]
+            trajs = [(c.regions, c.xs) for c in result.candidates]
+            trajs += [(c.regions, x) for c in result.candidates for x in c.stage2_iterates]
             n_circle = n_vertex = n_knots = 0
-            for xs in trajs:
+            for regions, xs in trajs:
                 poses = system.config(xs)
-                circ = circles_in_regions(result.regions, poses[:, :2], system.circumradius)
-                vert = footprints_in_regions(result.regions, place_footprint(system.footprint, poses))
+                circ = regions.disc_membership(poses[:, :2], system.circumradius).any(axis=1)
+                vert = regions.vertex_membership(place_footprint(system.footprint, poses)).any(axis=1)
                 bad = np.flatnonzero(circ & ~vert)
                 assert bad.size == 0, f"{problem.name}: circle test accepts knots {bad[:5]} the vertex test rejects"
                 # a trajectory the circle test accepts is accepted by the vertex test
@@ -272,7 +274,7 @@ def test_vertex_test_accepts_all_that_circle_test_accepts(solved, record_propert
             if test == "circle" and result.success:
                 rep = check_trajectory(problem.environment(), system.footprint, system.config(result.xs))
                 assert rep.collision_free, f"{problem.name} (circle test): solution collides"
-            rows.append((problem.name, test, result.status, result.cost, int(n_vertex), int(n_circle), n_knots))
+            rows.append((problem.name, test, result.status.value, result.cost, int(n_vertex), int(n_circle), n_knots))
     # the vertex test is strictly less conservative somewhere on the shipped box problems
     assert less_conservative > 0
     with capsys.disabled():
@@ -305,3 +307,57 @@ def test_result_not_worse_than_a_feasible_stage1_trajectory(solved, path):
         pytest.skip("no stage-1 trajectory is feasible on its own")
     assert result.cost <= min(feasible) + 1e-9, (
         f"{problem.name}: returned cost {result.cost:.4f} > feasible stage-1 cost {min(feasible):.4f}")
+
+
+# ------------------------------------------------------------------------------------------
+# (f) candidates are independent, stage status is reported
+# ------------------------------------------------------------------------------------------
+
+def test_candidates_solved_in_reverse_order_give_the_same_results(iris_cache):
+    """Every candidate starts from the same immutable context: the order does not matter."""
+    from chddp_opt.pipeline import Context, solve_candidate
+
+    problem = load_problem(PROBLEMS / "box_easy.yaml")
+    options = SolveOptions(cache_dir=iris_cache)
+    result = solve(problem, options)
+    assert len(result.candidates) >= 3
+    # a candidate patched its regions (separating regions added) while another did not: the
+    # case in which shared mutable regions made results depend on the order
+    assert any(len(c.regions) > c.regions.n_iris for c in result.candidates)
+    base = result.candidates[0].regions  # the IRIS regions come first in every candidate's set
+    ctx = Context(problem, problem.make_system(), problem.environment(),
+                  base.__class__(base.A[:base.n_iris], base.b[:base.n_iris], base.coverage, base.seconds,
+                                 base.inflation), options)
+    for c in reversed(result.candidates):
+        again = solve_candidate(ctx, c.seed_path, c.horizon)
+        assert again.origin == c.origin and again.note == c.note
+        assert again.cost == c.cost
+        np.testing.assert_array_equal(again.us, c.us)
+        np.testing.assert_array_equal(again.modes, c.modes)
+        assert len(again.regions) == len(c.regions)
+
+
+def test_iteration_limit_is_reported_not_hidden(iris_cache, tmp_path):
+    """A stage-2 DDP cut at 2 iterations says so in the result and in result.json."""
+    import json
+
+    from chddp_opt.cli import write_json_atomic
+    from chddp_opt.ddp import DDPOptions
+    from chddp_opt.stage1 import Stage1Options
+
+    problem = load_problem(PROBLEMS / "box_corridor.yaml")
+    opts = SolveOptions(cache_dir=iris_cache, homotopy_classes=1, multi_start=False,
+                        stage1=Stage1Options(ddp=DDPOptions(max_iter=3)),
+                        stage2=Stage2Options(ddp=DDPOptions(max_iter=2)))
+    result = solve(problem, opts)
+    assert result.stages["stage2"].status.value == "max_iterations"
+    assert result.stages["stage2"].iterations == 2
+    assert "iteration limit" in result.stages["stage2"].reason
+    inner = result.stages["stage1"].details["inner"]
+    assert inner.get("max_iterations", 0) >= 1  # inner stage-1 solves hit their limit too
+    write_json_atomic(tmp_path / "result.json", result.to_json())
+    rec = json.loads((tmp_path / "result.json").read_text())
+    assert rec["stages"]["stage2"]["status"] == "max_iterations"
+    assert rec["stages"]["stage1"]["one_hot"] in (True, False)
+    assert rec["stages"]["stage1"]["status"] in ("max_iterations", "not_one_hot")
+    assert rec["iterations"]["stage2"] == 2

@@ -11,7 +11,7 @@ from PIL import Image
 
 from chddp_opt import plotting
 from chddp_opt.plotting import (animate_solution, animation_frames, plot_history, plot_solution,
-                                region_vertices)
+)
 
 
 class FakeSystem:
@@ -139,6 +139,8 @@ def test_plot_solution_accepts_shapely_obstacles_and_nonconvex(tmp_path):
 
 
 def test_region_vertices():
+    from chddp_opt.regions import polytope_vertices as region_vertices
+
     A, b = REGION
     v = region_vertices(A, b)
     assert v.shape == (4, 2)

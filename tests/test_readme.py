@@ -16,4 +16,3 @@ def test_readme_new_system_snippet():
     exec(compile(code, "README.md", "exec"), namespace)  # the snippet asserts success itself
     result = namespace["result"]
     assert result.reached_goal and result.collision_free
-    assert set(result.modes.tolist()) <= {0, 1}

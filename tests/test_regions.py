@@ -6,16 +6,7 @@ import pytest
 import shapely
 
 from chddp_opt.environment import Environment, place_footprint
-from chddp_opt.regions import (
-    Regions,
-    circles_in_regions,
-    compute_regions,
-    convex_pieces,
-    footprints_in_regions,
-    region_index_vertices,
-    region_indices_vertices,
-    region_polygon,
-)
+from chddp_opt.regions import RegionSet, RegionTest, compute_regions, convex_pieces, region_polygon, segment_regions
 
 OBST5 = [
     [[2, 2], [3, 2], [3, 5], [2, 5]],
@@ -37,7 +28,7 @@ def regions(env):
 
 
 def test_regions_are_valid(env, regions):
-    assert isinstance(regions, Regions) and len(regions) >= 2
+    assert isinstance(regions, RegionSet) and len(regions) >= 2
     assert regions.inflation == 0.3 and regions.seconds > 0
     inflated = env.inflated_obstacles(0.3)
     ws = env.shrunk_workspace(0.3)
@@ -109,13 +100,13 @@ def test_vertex_test_agrees_with_shapely(regions):
     polys = regions.polygons()
     fps, poses = _random_footprints(rng, 400)
     verts = np.stack([place_footprint(fp, p[None])[0] for fp, p in zip(fps, poses)])  # (N, 5, 2)
-    got = footprints_in_regions(regions, verts)
-    idx = region_indices_vertices(regions, verts)
-    truth = np.array([any(P.covers(shapely.Polygon(v)) for P in polys) for v in verts])
-    assert 0 < truth.sum() < len(truth)
-    assert np.array_equal(got, truth)
+    M = regions.vertex_membership(verts)
+    idx = regions.first_containing(verts)
+    truth = np.array([[P.covers(shapely.Polygon(v)) for P in polys] for v in verts])
+    assert 0 < truth.any(axis=1).sum() < len(truth)
+    assert np.array_equal(M, truth)  # every (footprint, region) pair, not only "in some region"
     for v, i in zip(verts[:50], idx[:50]):
-        assert region_index_vertices(regions, v) == i
+        assert regions.first_containing(v[None])[0] == i
         if i >= 0:
             assert polys[i].covers(shapely.Polygon(v))
 
@@ -125,8 +116,14 @@ def test_circle_test_is_more_conservative(regions):
     fps, poses = _random_footprints(rng, 400)
     verts = np.stack([place_footprint(fp, p[None])[0] for fp, p in zip(fps, poses)])
     radii = np.array([np.max(np.linalg.norm(fp, axis=1)) for fp in fps])  # circumradius
-    vert_ok = footprints_in_regions(regions, verts)
-    circ_ok = np.array([circles_in_regions(regions, p[None, :2], r)[0] for p, r in zip(poses, radii)])
+    vert_ok = regions.vertex_membership(verts).any(axis=1)
+    circ_ok = np.array([regions.disc_membership(p[None, :2], r)[0].any() for p, r in zip(poses, radii)])
+    # membership() dispatches to the same two tests
+    for fp, p in list(zip(fps, poses))[:40]:
+        np.testing.assert_array_equal(regions.membership(p[None], fp, RegionTest.VERTICES),
+                                      regions.vertex_membership(place_footprint(fp, p[None])))
+        np.testing.assert_array_equal(regions.membership(p[None], fp, RegionTest.CIRCLE),
+                                      regions.disc_membership(p[None, :2], np.max(np.linalg.norm(fp, axis=1))))
     assert not np.any(circ_ok & ~vert_ok)       # never inside when the vertex test says outside
     assert np.sum(vert_ok & ~circ_ok) > 0       # and strictly more conservative somewhere
     # exact check of the circle test on one region: disk inside its polygon
@@ -138,14 +135,14 @@ def test_circle_test_is_more_conservative(regions):
 
 
 def test_circle_test_exact_on_a_box():
-    reg = Regions(A=(np.array([[1.0, 0], [-1, 0], [0, 1], [0, -1]]),),
-                  b=(np.array([1.0, 1, 1, 1]),), coverage=1.0, seconds=0.0, inflation=0.0)
+    reg = RegionSet(A=(np.array([[1.0, 0], [-1, 0], [0, 1], [0, -1]]),),
+                    b=(np.array([1.0, 1, 1, 1]),), coverage=1.0, seconds=0.0, inflation=0.0)
     c = np.array([[0.0, 0.0], [0.5, 0.0], [0.5 + 1e-6, 0.0], [0.5 + 1e-10, 0.0]])
-    assert circles_in_regions(reg, c, 0.5).tolist() == [True, True, False, True]
+    assert reg.disc_membership(c, 0.5)[:, 0].tolist() == [True, True, False, True]
     sq = np.array([[-0.5, -0.5], [0.5, -0.5], [0.5, 0.5], [-0.5, 0.5]])
-    assert footprints_in_regions(reg, (sq + [0.5, 0.0])[None]).tolist() == [True]
-    assert footprints_in_regions(reg, (sq + [0.5 + 1e-6, 0.0])[None]).tolist() == [False]
-    assert region_index_vertices(reg, sq * 10) == -1
+    assert reg.vertex_membership((sq + [0.5, 0.0])[None])[:, 0].tolist() == [True]
+    assert reg.vertex_membership((sq + [0.5 + 1e-6, 0.0])[None])[:, 0].tolist() == [False]
+    assert reg.first_containing((sq * 10)[None])[0] == -1
 
 
 def test_separating_region_holds_the_shape_and_no_obstacle():
@@ -174,3 +171,39 @@ def test_separating_region_holds_the_shape_and_no_obstacle():
         assert all(poly.intersection(o).area < 1e-12 for o in env.obstacles)
         assert env.workspace_box.buffer(1e-9).covers(poly)
     assert made >= 20
+
+
+def _two_boxes() -> RegionSet:
+    """[0, 2] x [0, 1] and [1, 3] x [0, 1]: they overlap on [1, 2] x [0, 1]."""
+    box = lambda x0, x1: (np.array([[1.0, 0], [-1, 0], [0, 1], [0, -1]]), np.array([x1, -x0, 1.0, 0.0]))
+    (A1, b1), (A2, b2) = box(0.0, 2.0), box(1.0, 3.0)
+    return RegionSet(A=(A1, A2), b=(b1, b2), coverage=1.0, seconds=0.0, inflation=0.0)
+
+
+def test_segment_regions_by_hand():
+    reg = _two_boxes()
+    pts = np.array([[0.5, 0.5], [1.5, 0.5], [2.5, 0.5], [3.5, 0.5]])  # last one outside both
+    M = reg.vertex_membership(pts[:, None, :])
+    assert M.tolist() == [[True, False], [True, True], [False, True], [False, False]]
+    # segment 0: only region 0 holds both ends; 1: only region 1; 2: none
+    assert segment_regions(M).tolist() == [0, 1, -1]
+    # both regions hold both knots of the first segment: the next segment's region is kept
+    M2 = reg.vertex_membership(np.array([[1.2, 0.5], [1.8, 0.5], [2.5, 0.5]])[:, None, :])
+    assert segment_regions(M2).tolist() == [1, 1]
+
+
+def test_nearest_padded_and_extended():
+    reg = _two_boxes()
+    assert reg.nearest(np.array([[-0.5, 0.5], [3.4, 0.5], [1.5, 5.0]])).tolist()[:2] == [0, 1]
+    rows = reg.padded(np.array([0, 1, 0]), faces=6, margin=0.1)
+    assert rows.shape == (3, 18)
+    A = rows[0, :12].reshape(6, 2)
+    b = rows[0, 12:]
+    np.testing.assert_allclose(A[:4], reg.A[0])
+    np.testing.assert_allclose(b[:4], reg.b[0] - 0.1)
+    np.testing.assert_allclose(A[4:], 0.0)
+    np.testing.assert_allclose(b[4:], 1.0)  # padding rows 0 v - 1 <= 0 hold for every v
+    np.testing.assert_array_equal(rows[0], rows[2])
+    big = reg.extended([np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])], [np.array([5.0, -4.0, 1.0, 0.0])])
+    assert len(big) == 3 and big.n_iris == 2 and len(reg) == 2
+    assert big.vertex_membership(np.array([[[4.5, 0.5]]])).tolist() == [[False, False, True]]

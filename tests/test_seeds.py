@@ -7,7 +7,8 @@ import pytest
 import shapely
 
 from chddp_opt.environment import Environment
-from chddp_opt.seeds import SeedPath, homotopy_paths, path_is_free, resample, rrt_path, winding_angles
+from chddp_opt.paths import densify, resample
+from chddp_opt.seeds import SeedPath, homotopy_paths, path_is_free, rrt_path, winding_angles
 
 INFL = 0.3
 

@@ -3,8 +3,10 @@
 import numpy as np
 import pytest
 
-from chddp_opt.hddp import HDDPOptions, relaxed_model
 from chddp_opt.objective import fixed_mode_model
+from chddp_opt.regions import RegionSet
+from chddp_opt.stage1 import Stage1Options, relaxed_model
+from chddp_opt.stage2 import stage2_model
 from chddp_opt.systems import available_systems, make_system
 from chddp_opt.systems.box_pushing import limit_surface_c
 
@@ -78,7 +80,7 @@ def test_fixed_mode_derivatives_match_finite_differences(name):
 @pytest.mark.parametrize("name", available_systems())
 def test_relaxed_derivatives_match_finite_differences(name):
     system = make_system(name)
-    opts = HDDPOptions()
+    opts = Stage1Options()
     model = relaxed_model(system, opts)
     rng = np.random.default_rng(1)
     n, na = system.n, system.n_modes
@@ -89,6 +91,81 @@ def test_relaxed_derivatives_match_finite_differences(name):
         r = np.concatenate([rng.uniform(-1, 1, n), np.ones(n), [0.5]])
         # the sparsity term is linearised by design: only first derivatives of l are exact
         _fd_check(model, x, np.concatenate([u, p]), r, second=False)
+
+
+def _fd_terminal(model, x, rT, h=1e-6):
+    d = np.asarray(model.terminal_diff(x, rT)).ravel()
+    n = len(x)
+    lT, gx, H = d[0], d[1:1 + n], d[1 + n:].reshape(n, n)
+    fd_g, fd_H = np.zeros(n), np.zeros((n, n))
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = h
+        dp, dm = (np.asarray(model.terminal_diff(x + s * e, rT)).ravel() for s in (1, -1))
+        fd_g[i] = (dp[0] - dm[0]) / (2 * h)
+        fd_H[:, i] = (dp[1:1 + n] - dm[1:1 + n]) / (2 * h)
+    np.testing.assert_allclose(gx, fd_g, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(H, fd_H, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(H, H.T, atol=1e-12)
+    return lT
+
+
+@pytest.mark.parametrize("name", available_systems())
+def test_terminal_cost_derivatives_match_finite_differences(name):
+    system = make_system(name)
+    rng = np.random.default_rng(4)
+    n = system.n
+    for model in (fixed_mode_model(system), relaxed_model(system, Stage1Options()), stage2_model(system)):
+        for _ in range(3):
+            x, goal = rng.uniform(-2, 2, n), rng.uniform(-2, 2, n)
+            lT = _fd_terminal(model, x, np.concatenate([goal, rng.uniform(0.05, 0.5, n)]))
+            assert lT >= 0
+
+
+@pytest.mark.parametrize("name", available_systems())
+def test_relaxed_second_derivatives_without_sparsity(name):
+    """With C_ST = 0 the relaxed model's Hessians (tracking + control) are exact."""
+    system = make_system(name)
+    model = relaxed_model(system, Stage1Options())
+    rng = np.random.default_rng(5)
+    n, na = system.n, system.n_modes
+    for _ in range(3):
+        x, u = _random_point(system, rng)
+        p = rng.dirichlet(np.ones(na))
+        r = np.concatenate([rng.uniform(-1, 1, n), rng.uniform(0.1, 1, n), [0.0]])
+        _fd_check(model, x, np.concatenate([u, p]), r, second=True)
+
+
+def _random_regions(rng, faces: int) -> np.ndarray:
+    """Two random convex regions as stage-2 parameters (2 x [A row-major | b]), each with
+    ``faces`` or fewer active rows, placed so that some footprint vertices violate them."""
+    out = []
+    for _ in range(2):
+        k = int(rng.integers(3, faces + 1))
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+        A = np.column_stack([np.cos(ang), np.sin(ang)])
+        b = rng.uniform(0.2, 1.5, k)
+        reg = RegionSet(A=(A,), b=(b,), coverage=1.0, seconds=0.0, inflation=0.0)
+        out.append(reg.padded(np.array([0]), faces)[0])
+    return np.concatenate(out)
+
+
+@pytest.mark.parametrize("name", available_systems())
+def test_stage2_model_with_region_penalty_matches_finite_differences(name):
+    system = make_system(name)
+    faces = 8
+    model = stage2_model(system, faces=faces)
+    rng = np.random.default_rng(6)
+    checked = 0
+    for a in range(system.n_modes):
+        for _ in range(3):
+            x, u = _random_point(system, rng)
+            r = np.concatenate([np.eye(system.n_modes)[a], _random_regions(rng, faces), [50.0]])
+            terms = np.asarray(model.terms(x, u, r)).ravel()
+            if terms[list(model.term_names).index("regions")] > 0:
+                checked += 1
+            _fd_check(model, x, u, r, second=True, h=1e-7)
+    assert checked >= 1  # the penalty was active at some of the points
 
 
 @pytest.mark.parametrize("name", available_systems())

@@ -5,12 +5,14 @@
 
 from __future__ import annotations
 
+import json
 from collections.abc import Callable
 
 from .hybrid_system import HybridSystem, rk4
 
 Factory = Callable[..., HybridSystem]
 _REGISTRY: dict[str, tuple[Factory, dict]] = {}
+_BUILT: dict[tuple, HybridSystem] = {}
 
 
 def register_system(name: str, factory: Factory, defaults: dict | None = None) -> None:
@@ -20,6 +22,8 @@ def register_system(name: str, factory: Factory, defaults: dict | None = None) -
     are rejected by :func:`make_system`.
     """
     _REGISTRY[name] = (factory, dict(defaults or {}))
+    for k in [k for k in _BUILT if k[0] == name]:  # a re-registered name builds afresh
+        del _BUILT[k]
 
 
 def available_systems() -> list[str]:
@@ -40,7 +44,13 @@ def make_system(name: str, params: dict | None = None, dt: float = 0.1) -> Hybri
     if unknown:
         raise ValueError(f"unknown parameter {unknown[0]!r} for {name} (known: {', '.join(sorted(defaults))})")
     merged = {**defaults, **params}
-    return factory(dt=dt, **merged)
+    try:
+        key = (name, json.dumps(merged, sort_keys=True), float(dt))
+    except (TypeError, ValueError):  # unhashable parameter values: build without memo
+        return factory(dt=dt, **merged)
+    if key not in _BUILT:  # one object per value: building derives CasADi expressions
+        _BUILT[key] = factory(dt=dt, **merged)
+    return _BUILT[key]
 
 
 from . import box_pushing, dubins_gears, hybrid_integrator, unicycle  # noqa: E402,F401  (register)

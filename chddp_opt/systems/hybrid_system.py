@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 from collections.abc import Sequence
 from functools import cached_property
 
@@ -42,7 +43,9 @@ class HybridSystem:
         contact: optional ``(x (n,), mode) -> (2,)`` world point where the actuator touches
             (drawn in animations).
 
-    The system is immutable; compiled derivatives live in :mod:`chddp_opt.models`.
+    The system is immutable and compares by value (:attr:`key`: a hash of its discrete dynamics,
+    bounds, footprint and labels), so models compiled for one system serve every equal one;
+    compiled derivatives live in :mod:`chddp_opt.models`.
     """
 
     def __init__(self, name: str, state: ca.SX, control: ca.SX, modes: Sequence[ca.SX],
@@ -147,6 +150,15 @@ class HybridSystem:
         th = np.zeros(len(xs)) if ith is None else xs[:, ith]
         return np.column_stack([xs[:, ix], xs[:, iy], th])
 
+    def footprint_expr(self, x: ca.SX) -> list[ca.SX]:
+        """World footprint vertices as CasADi expressions (2,) of the state x (one for a point)."""
+        ix, iy, ith = self.pose
+        p = ca.vertcat(x[ix], x[iy])
+        if self.footprint is None:
+            return [p]
+        c, s = (1.0, 0.0) if ith is None else (ca.cos(x[ith]), ca.sin(x[ith]))
+        return [p + ca.vertcat(c * vx - s * vy, s * vx + c * vy) for vx, vy in self.footprint]
+
     def footprint_world(self, x: np.ndarray) -> np.ndarray:
         """Footprint vertices (k, 2) in the world at state x (n,); (1, 2) for a point."""
         px, py, th = self.config(x)[0]
@@ -163,6 +175,23 @@ class HybridSystem:
     def circumradius(self) -> float:
         """Radius of the smallest origin-centred circle holding the footprint (0 for a point)."""
         return 0.0 if self.footprint is None else float(np.max(np.linalg.norm(self.footprint, axis=1)))
+
+    @cached_property
+    def key(self) -> str:
+        """Value key: equal for two systems with the same dynamics, bounds, footprint and dt."""
+        h = hashlib.sha256(self.name.encode())
+        h.update(self._all_steps_fn.serialize().encode())
+        for a in (self.lower, self.upper, np.zeros(0) if self.footprint is None else self.footprint):
+            h.update(np.ascontiguousarray(a, float).tobytes())
+        h.update(repr((self.dt, self.pose, self.angle_indices, self.mode_labels, self.state_labels,
+                       self.control_labels)).encode())
+        return h.hexdigest()[:24]
+
+    def __eq__(self, other: object) -> bool:
+        return isinstance(other, HybridSystem) and (self is other or self.key == other.key)
+
+    def __hash__(self) -> int:
+        return hash(self.key)
 
     def __repr__(self) -> str:
         return (f"HybridSystem({self.name!r}, n={self.n}, m={self.m}, modes={list(self.mode_labels)}, "

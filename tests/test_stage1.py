@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from chddp_opt.ddp import solve_ddp
-from chddp_opt.hddp import reference_states, solve_hddp
+from chddp_opt.stage1 import reference_states, solve_stage1
 from chddp_opt.objective import fixed_mode_ocp
 from chddp_opt.systems import make_system
 
@@ -28,7 +28,7 @@ def _best_single_mode(system, x0, goal, tol, T):
 def test_box_pushing_switches_faces(goal, T):
     s = make_system("box_pushing")
     x0, goal, tol = np.zeros(3), np.array(goal), np.array([0.1, 0.1, 0.2])
-    h = solve_hddp(s, x0, goal, tol, _straight(s, x0, goal, T))
+    h = solve_stage1(s, x0, goal, tol, _straight(s, x0, goal, T))
     assert h.one_hot and np.all(np.min(np.abs(h.p - np.round(h.p)), axis=1) <= 1e-2)
     fixed = solve_ddp(fixed_mode_ocp(s, x0, goal, tol, h.modes), h.us)
     err = np.abs(fixed.xs[-1] - goal)
@@ -40,7 +40,7 @@ def test_box_pushing_switches_faces(goal, T):
 def test_box_behind_needs_a_face_other_than_the_initial_push():
     s = make_system("box_pushing")
     x0, goal, tol = np.zeros(3), np.array([-2.0, 0.0, np.pi / 2]), np.array([0.1, 0.1, 0.2])
-    h = solve_hddp(s, x0, goal, tol, _straight(s, x0, goal, 150))
+    h = solve_stage1(s, x0, goal, tol, _straight(s, x0, goal, 150))
     assert len(set(h.modes.tolist())) >= 2  # one face alone is costlier (checked above)
 
 
@@ -48,7 +48,7 @@ def test_dubins_parking_finds_reverse_gear():
     s = make_system("dubins_gears")
     x0, goal, tol = np.zeros(3), np.array([-2.0, 0.0, 0.0]), np.array([0.1, 0.1, 0.2])
     T = 60
-    h = solve_hddp(s, x0, goal, tol, _straight(s, x0, goal, T))
+    h = solve_stage1(s, x0, goal, tol, _straight(s, x0, goal, T))
     reverse = [a for a, g in enumerate(s.params["gears"]) if g < 0]
     assert h.one_hot
     assert np.mean(np.isin(h.modes, reverse)) > 0.8
@@ -59,7 +59,7 @@ def test_dubins_parking_finds_reverse_gear():
 def test_hybrid_integrator_picks_the_direction_of_the_goal():
     s = make_system("hybrid_integrator")  # 8 directions, 45 degrees apart
     x0, goal, tol = np.zeros(2), np.array([2.0, 2.0]), np.array([0.05, 0.05])
-    h = solve_hddp(s, x0, goal, tol, _straight(s, x0, goal, 40))
+    h = solve_stage1(s, x0, goal, tol, _straight(s, x0, goal, 40))
     assert h.one_hot
     moving = h.us[:, 0] > 1e-6
     assert np.all(h.modes[moving] == 1)  # the 45-degree mode

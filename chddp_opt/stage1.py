@@ -1,4 +1,4 @@
-"""Stage 1: hybrid DDP over relaxed modes (Pajarinen et al., IROS 2017) that finds the mode sequence.
+"""Stage 1, HDDP: hybrid DDP over relaxed modes (Pajarinen et al., IROS 2017) finds the mode sequence.
 
 The control is ``w = (u, p)`` with ``p`` on the probability simplex and the dynamics
 ``sum_a p_a F_a(x, u)``. The cost tracks a reference path with the pseudo-Huber function, penalises
@@ -6,12 +6,15 @@ controls, and adds the mode-sparsity cost ``C_ST sum_a g(p_a)`` (the continuous 
 :func:`chddp_opt.costs.sparsity_tent`). Schedule: DDP is solved with ``C_ST = c_st_init``, then
 ``C_ST`` is multiplied by ``c_st_factor`` and DDP warm-started again, until every ``p_t`` is within
 ``one_hot_tol`` of a vertex of the simplex (or ``max_outer`` solves). The mode sequence is then
-``argmax_a p_t``.
+``argmax_a p_t``. The stage reports a :class:`~chddp_opt.result.StageRecord`: ``not_one_hot`` when
+the schedule ended with mixed modes, else the last inner DDP's status; how every inner solve
+ended is counted in its details.
 """
 
 from __future__ import annotations
 
 import time
+from collections import Counter
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -21,18 +24,20 @@ import numpy as np
 from .costs import pseudo_huber, sparsity_tent, state_error
 from .ddp import DDPOptions, DDPResult, solve_ddp
 from .models import OCP, KnotModel, build_model
-from .objective import ObjectiveWeights, control_cost, goal_cost
-from .seeds import resample
+from .objective import control_cost, goal_cost
+from .paths import resample
+from .result import StageRecord, StageStatus
 from .systems import HybridSystem
 
 
 @dataclass(frozen=True)
-class HDDPOptions:
+class Stage1Options:
     """Stage-1 settings.
 
     Attributes:
-        c_st_init, c_st_factor: sparsity weight schedule (C_ST grows geometrically per outer solve).
-        max_outer: outer solves at most; one_hot_tol: stop when max_a p_t >= 1 - one_hot_tol.
+        c_st_init, c_st_factor: sparsity weight schedule (C_ST grows geometrically per outer solve);
+            c_st_init > 0, c_st_factor > 1.
+        max_outer: outer solves at most (>= 1); one_hot_tol: stop when max_a p_t >= 1 - one_hot_tol.
         tracking_delta: pseudo-Huber width of the tracking cost (metres / radians).
         position_weight, angle_weight: tracking weights of pose positions and other state entries.
         control_weight: weight of the control term; goal_weight: terminal goal term.
@@ -50,10 +55,17 @@ class HDDPOptions:
     goal_weight: float = 10.0
     ddp: DDPOptions = field(default_factory=lambda: DDPOptions(max_iter=60, tol_cost=1e-6))
 
+    def __post_init__(self):
+        if not (self.c_st_init > 0 and self.c_st_factor > 1 and self.max_outer >= 1):
+            raise ValueError("stage 1: need c_st_init > 0, c_st_factor > 1 and max_outer >= 1")
+        if not 0 < self.one_hot_tol < 0.5:
+            raise ValueError(f"one_hot_tol: must be in (0, 0.5), got {self.one_hot_tol}")
+
 
 @dataclass(frozen=True)
-class HDDPResult:
-    """Stage-1 outcome: xs (T+1, n), us (T, m), p (T, N_a) relaxed modes, modes (T,) = argmax p."""
+class Stage1Result:
+    """Stage-1 outcome: xs (T+1, n), us (T, m), p (T, N_a) relaxed modes, modes (T,) = argmax p;
+    record: the stage's status record; last: the final inner DDP solve."""
 
     xs: np.ndarray
     us: np.ndarray
@@ -64,6 +76,7 @@ class HDDPResult:
     iterations: int
     c_st: float
     seconds: float
+    record: StageRecord
     last: DDPResult = field(repr=False)
 
     @property
@@ -71,22 +84,27 @@ class HDDPResult:
         return int(np.count_nonzero(np.diff(self.modes)))
 
 
+def relaxed_model(system: HybridSystem, options: Stage1Options) -> KnotModel:
+    """The stage-1 knot model (cached by the system's value and the options that shape it)."""
+    return _relaxed_model(system, options.tracking_delta, options.control_weight, options.goal_weight)
+
+
 @lru_cache(maxsize=32)
-def relaxed_model(system: HybridSystem, options: HDDPOptions) -> KnotModel:
+def _relaxed_model(system: HybridSystem, tracking_delta: float, control_weight: float,
+                   goal_weight: float) -> KnotModel:
     n, m, na = system.n, system.m, system.n_modes
     x, w = ca.SX.sym("x", n), ca.SX.sym("w", m + na)
     u, p = w[:m], w[m:]
     r = ca.SX.sym("r", 2 * n + 1)  # reference state, tracking weights, C_ST
     ref, q, c_st = r[:n], r[n:2 * n], r[2 * n]
     e = state_error(x, ref, system.angle_indices)
-    tracking = ca.dot(q, pseudo_huber(e, options.tracking_delta))
+    tracking = ca.dot(q, pseudo_huber(e, tracking_delta))
     sparsity = c_st * sum(sparsity_tent(p[a], na) for a in range(na)) if na > 1 else ca.SX(0)
     rT = ca.SX.sym("rT", 2 * n)
-    weights = ObjectiveWeights(goal=options.goal_weight)
     return build_model(
         f"{system.name}_relaxed", x, w, r, system.relaxed(x, u, p),
-        {"tracking": tracking, "control": control_cost(system, u, options.control_weight), "sparsity": sparsity},
-        rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], weights.goal)}, simplex=(m, m + na),
+        {"tracking": tracking, "control": control_cost(system, u, control_weight), "sparsity": sparsity},
+        rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], goal_weight)}, simplex=(m, m + na),
         linearised=("sparsity",))
 
 
@@ -125,10 +143,14 @@ def fill_idle_modes(system: HybridSystem, xs: np.ndarray, us: np.ndarray, modes:
     return modes
 
 
-def solve_hddp(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, ref: np.ndarray,
-               options: HDDPOptions = HDDPOptions(), us_init: np.ndarray | None = None,
-               p_init: np.ndarray | None = None) -> HDDPResult:
-    """Run stage 1 tracking ``ref`` (T+1, n); returns the mode sequence and its trajectory."""
+def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, ref: np.ndarray,
+                 options: Stage1Options = Stage1Options(), us_init: np.ndarray | None = None,
+                 p_init: np.ndarray | None = None) -> Stage1Result:
+    """Run stage 1 (HDDP) tracking ``ref`` (T+1, n); returns the mode sequence and its trajectory.
+
+    us_init (T, m), p_init (T, N_a): initial controls and relaxed modes (default: mid-box controls,
+    uniform p).
+    """
     t0 = time.perf_counter()
     n, m, na = system.n, system.m, system.n_modes
     T = len(ref) - 1
@@ -151,19 +173,31 @@ def solve_hddp(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.n
     c_st = options.c_st_init
     iterations, outer = 0, 0
     res = None
+    inner = Counter()
     for outer in range(1, options.max_outer + 1):
         params[:, 2 * n] = c_st
         ocp = OCP(model, np.asarray(x0, float), params.copy(), np.concatenate([goal, tol]).astype(float),
                   lower, upper)
         res = solve_ddp(ocp, ws, options.ddp)
         iterations += res.iterations
+        inner[res.status.value] += 1
         ws = res.ws
         if np.all(ws[:, m:].max(axis=1) >= 1 - options.one_hot_tol):
             break
         c_st *= options.c_st_factor
     p = ws[:, m:]
     modes = fill_idle_modes(system, res.xs[:-1], ws[:, :m], np.argmax(p, axis=1))
-    return HDDPResult(xs=res.xs, us=ws[:, :m].copy(), p=p.copy(), modes=modes,
-                      one_hot=bool(np.all(p.max(axis=1) >= 1 - options.one_hot_tol)),
-                      outer_iterations=outer, iterations=iterations, c_st=c_st,
-                      seconds=time.perf_counter() - t0, last=res)
+    one_hot = bool(np.all(p.max(axis=1) >= 1 - options.one_hot_tol))
+    seconds = time.perf_counter() - t0
+    if one_hot:
+        status, reason = StageStatus.from_ddp(res.status), res.reason
+    else:
+        mixed = int(np.sum(p.max(axis=1) < 1 - options.one_hot_tol))
+        status = StageStatus.NOT_ONE_HOT
+        reason = (f"{mixed} of {T} knots still mixed after {outer} sparsity rounds (C_ST {c_st:.3g}); "
+                  f"rounded to the most likely mode")
+    record = StageRecord(status, iterations, seconds, reason,
+                         dict(one_hot=one_hot, outer_iterations=outer, c_st=c_st, inner=dict(inner)))
+    return Stage1Result(xs=res.xs, us=ws[:, :m].copy(), p=p.copy(), modes=modes, one_hot=one_hot,
+                        outer_iterations=outer, iterations=iterations, c_st=c_st, seconds=seconds,
+                        record=record, last=res)

@@ -1,0 +1,313 @@
+"""The CHDDP pipeline (SPEC section 2, Algorithm 1 of the CHDDP paper): ``solve(problem) -> Result``.
+
+    problem -> seed paths in distinct homotopy classes (:mod:`chddp_opt.seeds`)
+            -> IRIS free-space regions (:mod:`chddp_opt.regions`)
+            -> per seed: stage 1 (:mod:`chddp_opt.stage1`) -> stage 2 (:mod:`chddp_opt.stage2`)
+            -> the best candidate, all kept
+
+Every candidate is solved by :func:`solve_candidate` from the same immutable :class:`Context`, so
+its result does not depend on which candidates ran before it.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+
+from .environment import Environment
+from .evaluation import Score, mode_switches, score
+from .objective import ObjectiveWeights
+from .paths import densify
+from .problem import Problem
+from .regions import RegionSet, compute_regions
+from .result import Result, SolveStatus, StageRecord, StageStatus
+from .seeds import SeedPath, homotopy_paths, rrt_path
+from .stage1 import Stage1Options, Stage1Result, reference_states, solve_stage1
+from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
+from .systems import HybridSystem
+
+__all__ = ["SolveOptions", "HorizonOptions", "Candidate", "Context", "solve", "solve_candidate",
+           "choose_horizon"]
+
+
+@dataclass(frozen=True)
+class HorizonOptions:
+    """How the horizon is chosen when the problem gives none.
+
+    Attributes:
+        speed_fraction: T = seed length / (speed_fraction * fastest sampled speed) / dt, in (0, 1].
+        min_steps, max_steps: T is clipped to [min_steps, max_steps].
+        samples: random controls sampled to estimate the fastest speed.
+    """
+
+    speed_fraction: float = 0.6
+    min_steps: int = 20
+    max_steps: int = 2000
+    samples: int = 64
+
+    def __post_init__(self):
+        if not 0 < self.speed_fraction <= 1:
+            raise ValueError(f"speed_fraction: must be in (0, 1], got {self.speed_fraction}")
+        if not 1 <= self.min_steps <= self.max_steps:
+            raise ValueError("min_steps, max_steps: need 1 <= min_steps <= max_steps")
+
+
+@dataclass(frozen=True)
+class SolveOptions:
+    """Pipeline settings.
+
+    Attributes:
+        seed: seeds every random component (IRIS seeding order, OMPL).
+        homotopy_classes: seed paths tried (k shortest in distinct homotopy classes), >= 1.
+        seed_margin: extra inflation (m) of the obstacles for seed paths, beyond the circumradius.
+        seed_max_pops: bound on the homotopy search (states expanded).
+        rrt_time_limit: seconds for the OMPL RRT fallback; rrt_retry_margin: the inflation
+            margin (m) of its second try, when the first (with seed_margin) finds nothing.
+        densify_step: spacing (m) of the IRIS seed points placed along the seed paths.
+        coverage_target, max_regions: IRIS stopping rule.
+        multi_start: when no candidate succeeds, rerun both stages on the shortest seed from each
+            single mode (p one-hot), then with a ``multi_start_factor`` times longer horizon (when
+            the problem does not fix it), until one succeeds.
+        weights: the original objective's weights.
+        stage1, stage2, horizon: options of the stages and of the horizon rule.
+        cache_dir: IRIS cache folder (None: no cache).
+    """
+
+    seed: int = 0
+    homotopy_classes: int = 3
+    seed_margin: float = 0.15
+    seed_max_pops: int = 200_000
+    rrt_time_limit: float = 1.0
+    rrt_retry_margin: float = 0.02
+    densify_step: float = 0.5
+    coverage_target: float = 0.9
+    max_regions: int = 30
+    multi_start: bool = True
+    multi_start_factor: float = 1.6
+    weights: ObjectiveWeights = ObjectiveWeights()
+    stage1: Stage1Options = Stage1Options()
+    stage2: Stage2Options = Stage2Options()
+    horizon: HorizonOptions = HorizonOptions()
+    cache_dir: str | None = None
+
+    def __post_init__(self):
+        if self.homotopy_classes < 1:
+            raise ValueError("homotopy_classes: must be >= 1")
+        if self.seed_margin < 0 or self.rrt_retry_margin < 0 or self.densify_step <= 0:
+            raise ValueError("seed_margin, rrt_retry_margin >= 0 and densify_step > 0 needed")
+        if not 0 < self.coverage_target <= 1 or self.max_regions < 1:
+            raise ValueError("coverage_target in (0, 1] and max_regions >= 1 needed")
+        if self.multi_start_factor < 1:
+            raise ValueError("multi_start_factor: must be >= 1")
+
+
+@dataclass(frozen=True, eq=False)
+class Context:
+    """What every candidate of one solve shares (immutable): problem, system, environment,
+    regions and options."""
+
+    problem: Problem
+    system: HybridSystem
+    env: Environment
+    regions: RegionSet
+    options: SolveOptions
+
+    @property
+    def x0(self) -> np.ndarray:
+        return np.asarray(self.problem.start, float)
+
+    def score(self, us: np.ndarray, modes: np.ndarray) -> Score:
+        p = self.problem
+        return score(self.system, self.env, self.x0, p.goal, p.goal_tolerance, us, modes, self.options.weights)
+
+
+@dataclass(frozen=True)
+class Candidate:
+    """One seed path carried through both stages.
+
+    origin: which stage's trajectory the candidate returns ("stage 2", or "stage 1" when that
+    trajectory is valid and cheaper); regions: the region set its stage 2 used.
+    """
+
+    seed_path: SeedPath
+    horizon: int
+    stage1: Stage1Result
+    stage2: Stage2Result
+    us: np.ndarray
+    modes: np.ndarray
+    score: Score
+    origin: str = "stage 2"
+    note: str = ""
+
+    xs = property(lambda self: self.score.xs)
+    cost = property(lambda self: self.score.cost)
+    cost_terms = property(lambda self: self.score.cost_terms)
+    collision = property(lambda self: self.score.collision)
+    reached_goal = property(lambda self: self.score.reached_goal)
+    goal_error = property(lambda self: self.score.goal_error)
+    success = property(lambda self: self.score.success)
+
+    @property
+    def regions(self) -> RegionSet:
+        return self.stage2.regions
+
+    @property
+    def stage2_iterates(self) -> tuple:
+        return self.stage2.iterates
+
+    @property
+    def K(self) -> np.ndarray | None:
+        """Stage-2 gains about this candidate's trajectory (None when it is not stage 2's)."""
+        ddp = self.stage2.ddp
+        return ddp.K if (ddp is not None and self.origin == "stage 2") else None
+
+    def stages(self) -> dict:
+        return dict(stage1=self.stage1.record, stage2=self.stage2.record)
+
+    def to_json(self) -> dict:
+        return dict(signature=list(self.seed_path.signature), source=self.seed_path.source,
+                    seed_length=round(self.seed_path.length, 4), horizon=self.horizon,
+                    cost=_num(self.cost), success=self.success,
+                    collision_free=self.collision.collision_free, reached_goal=self.reached_goal,
+                    mode_switches=mode_switches(self.modes), origin=self.origin, note=self.note,
+                    stages={k: r.to_json() for k, r in self.stages().items()})
+
+
+def _num(v):
+    v = float(v)
+    return v if math.isfinite(v) else None
+
+
+def choose_horizon(system: HybridSystem, path_length: float, x0: np.ndarray, options: HorizonOptions = HorizonOptions(),
+                   seed: int = 0) -> int:
+    """Steps for a path of the given length at ``speed_fraction`` of the system's fastest sampled
+    speed."""
+    rng = np.random.default_rng(seed)
+    lo, hi = np.max(system.lower, 0), np.min(system.upper, 0)
+    lo, hi = np.where(np.isfinite(lo), lo, -1.0), np.where(np.isfinite(hi), hi, 1.0)
+    us = lo + (hi - lo) * rng.uniform(size=(options.samples, system.m))
+    xs = np.tile(np.asarray(x0, float), (options.samples, 1))
+    nxt = system.next_states(xs, us)  # (samples, N_a, n)
+    ix, iy, _ = system.pose
+    speed = np.max(np.hypot(nxt[..., ix] - xs[:, None, ix], nxt[..., iy] - xs[:, None, iy])) / system.dt
+    steps = math.ceil(path_length / (options.speed_fraction * speed) / system.dt)
+    return int(np.clip(steps, options.min_steps, options.max_steps))
+
+
+def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None) -> Candidate:
+    """Stage 1 then stage 2 on one seed path with T steps; p_init (N_a,) starts stage 1's modes.
+
+    Pure in ``ctx``: the result depends only on its arguments.
+    """
+    system, problem, opts = ctx.system, ctx.problem, ctx.options
+    x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
+    ref = reference_states(system, seed_path.points, x0, goal, T)
+    s1 = solve_stage1(system, x0, goal, tol, ref, opts.stage1,
+                      p_init=None if p_init is None else np.tile(p_init, (T, 1)))
+    feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
+    s2 = solve_stage2(system, x0, goal, tol, s1.modes, s1.us, ref, feas, opts.stage2, opts.weights)
+    # the stage-1 trajectory is kept only when it is a valid solution and cheaper (restoration
+    # into the regions can cost more than it saves)
+    best = Candidate(seed_path, T, s1, s2, s1.us, s1.modes, ctx.score(s1.us, s1.modes), "stage 1", s2.note)
+    if s2.ddp is not None:
+        c2 = replace(best, us=s2.ddp.ws, score=ctx.score(s2.ddp.ws, s1.modes), origin="stage 2")
+        if not (best.success and (not c2.success or best.cost < c2.cost)):
+            best = c2
+    return best
+
+
+def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
+    """Run the CHDDP pipeline on a problem; see the module docstring and SPEC section 2."""
+    t_start = time.perf_counter()
+    timings = dict(regions=0.0, seed=0.0, stage1=0.0, stage2=0.0)
+    system = problem.make_system()
+    env = problem.environment()
+    start, goal = np.asarray(problem.start, float), np.asarray(problem.goal, float)
+    ix, iy, _ = system.pose
+
+    t = time.perf_counter()
+    inflation = system.circumradius + options.seed_margin
+    try:
+        seeds = homotopy_paths(env, start[[ix, iy]], goal[[ix, iy]], inflation, k=options.homotopy_classes,
+                               max_pops=options.seed_max_pops)
+    except ValueError:
+        seeds = []  # start or goal too close to an obstacle for this inflation: try RRT below
+    if not seeds:
+        for infl in (inflation, system.circumradius + options.rrt_retry_margin):
+            path = rrt_path(env, start[[ix, iy]], goal[[ix, iy]], infl, seed=options.seed,
+                            time_limit=options.rrt_time_limit)
+            if path is not None:
+                seeds = [path]
+                break
+    timings["seed"] = time.perf_counter() - t
+    if not seeds:
+        timings["total"] = time.perf_counter() - t_start
+        skipped = StageRecord(StageStatus.SKIPPED, reason="no seed path")
+        return failure_result(problem, system, "chddp", options.seed, timings, SolveStatus.NO_PATH,
+                              "no collision-free path between start and goal (goal enclosed or unreachable)",
+                              dict(stage1=skipped, stage2=skipped))
+
+    t = time.perf_counter()
+    pts = np.vstack([densify(s.points, options.densify_step) for s in seeds])
+    regions = compute_regions(env, 0.0, seed_points=pts, coverage_target=options.coverage_target,
+                              max_regions=options.max_regions, seed=options.seed, cache_dir=options.cache_dir)
+    timings["regions"] = time.perf_counter() - t
+    ctx = Context(problem, system, env, regions, options)
+
+    def run(sp: SeedPath, T: int, p_init=None) -> Candidate:
+        c = solve_candidate(ctx, sp, T, p_init)
+        timings["stage1"] += c.stage1.record.seconds
+        timings["stage2"] += c.stage2.record.seconds
+        return c
+
+    def horizon(sp: SeedPath) -> int:
+        return problem.horizon or choose_horizon(system, sp.length, start, options.horizon, options.seed)
+
+    candidates = [run(sp, horizon(sp)) for sp in seeds]
+    if not any(c.success for c in candidates) and options.multi_start:
+        # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
+        # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
+        # here, with more steps (slow modes need them)
+        T0 = horizon(seeds[0])
+        singles = list(range(system.n_modes)) if system.n_modes > 1 else []
+        starts = [(T0, a) for a in singles]
+        if problem.horizon is None:
+            starts += [(int(options.multi_start_factor * T0), a) for a in [None] + singles]
+        for T, a in starts:
+            c = run(seeds[0], T, None if a is None else np.eye(system.n_modes)[a])
+            how = f"multi-start T={T}" + ("" if a is None else f" from mode {a}")
+            candidates.append(replace(c, note=f"{how}; {c.note}".rstrip("; ")))
+            if c.success:
+                break
+    ok = [c for c in candidates if c.success]
+    best = min(ok or candidates, key=lambda c: (not c.collision.collision_free, not c.reached_goal, c.cost))
+    timings["total"] = time.perf_counter() - t_start
+    if ok:
+        status, reason = SolveStatus.SOLVED, ""
+    elif not best.collision.collision_free:
+        status = SolveStatus.COLLISION
+        reason = ("stage 2 could not make any candidate collision free"
+                  if best.stage2.ddp is None else "no candidate trajectory is collision free")
+    else:
+        status = SolveStatus.GOAL_NOT_REACHED
+        reason = f"goal error {np.round(best.goal_error, 3).tolist()} above tolerance"
+    return Result(problem=problem.name, method="chddp", seed=options.seed, status=status, cost=best.cost,
+                  cost_terms=best.cost_terms, reached_goal=best.reached_goal, goal_error=best.goal_error,
+                  collision_free=best.collision.collision_free, min_clearance=best.collision.min_clearance,
+                  horizon=len(best.us), dt=system.dt, timings=timings, xs=best.xs, us=best.us,
+                  modes=best.modes, stages=best.stages(), K=best.K, reason=reason,
+                  candidates=tuple(candidates), regions=best.regions, seed_paths=tuple(seeds))
+
+
+def failure_result(problem: Problem, system: HybridSystem, method: str, seed: int, timings: dict,
+                   status: SolveStatus, reason: str, stages: dict | None = None) -> Result:
+    """A result with no trajectory (nothing was found)."""
+    n, m = system.n, system.m
+    return Result(problem=problem.name, method=method, seed=seed, status=status, cost=float("nan"),
+                  cost_terms={}, reached_goal=False, goal_error=np.full(n, np.nan), collision_free=False,
+                  min_clearance=float("nan"), horizon=0, dt=system.dt, timings=timings,
+                  xs=np.zeros((0, n)), us=np.zeros((0, m)), modes=np.zeros(0, int),
+                  stages=stages or {}, reason=reason)
