@@ -24,13 +24,13 @@ from .paths import densify
 from .problem import Problem
 from .regions import RegionSet, compute_regions
 from .result import Result, SolveStatus, StageRecord, StageStatus
-from .seeds import SeedPath, homotopy_paths, rrt_path
+from .seeds import SeedPath, homotopy_paths, rrt_path, seed_from_points
 from .stage1 import Stage1Options, Stage1Result, reference_states, solve_stage1
 from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
 from .systems import HybridSystem
 
 __all__ = ["SolveOptions", "HorizonOptions", "Candidate", "Context", "solve", "solve_candidate",
-           "choose_horizon"]
+           "solve_candidate_fixed_modes", "solve_from_trajectory", "choose_horizon", "failure_result"]
 
 
 @dataclass(frozen=True)
@@ -197,16 +197,46 @@ def choose_horizon(system: HybridSystem, path_length: float, x0: np.ndarray, opt
     return int(np.clip(steps, options.min_steps, options.max_steps))
 
 
-def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None) -> Candidate:
-    """Stage 1 then stage 2 on one seed path with T steps; p_init (N_a,) starts stage 1's modes.
+def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
+                    ref: np.ndarray | None = None, us_init: np.ndarray | None = None) -> Candidate:
+    """Stage 1 then stage 2 on one seed path with T steps.
 
-    Pure in ``ctx``: the result depends only on its arguments.
+    p_init: (N_a,) or (T, N_a) initial relaxed modes of stage 1; ref: (T+1, n) reference states
+    (default: the seed path resampled); us_init: (T, m) initial controls of stage 1. Pure in
+    ``ctx``: the result depends only on its arguments.
     """
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
-    ref = reference_states(system, seed_path.points, x0, goal, T)
-    s1 = solve_stage1(system, x0, goal, tol, ref, opts.stage1,
-                      p_init=None if p_init is None else np.tile(p_init, (T, 1)))
+    if ref is None:
+        ref = reference_states(system, seed_path.points, x0, goal, T)
+    if p_init is not None:
+        p_init = np.broadcast_to(np.asarray(p_init, float), (T, system.n_modes)).copy()
+    s1 = solve_stage1(system, x0, goal, tol, ref, opts.stage1, us_init=us_init, p_init=p_init)
+    return _finish(ctx, seed_path, T, s1, ref)
+
+
+def solve_candidate_fixed_modes(ctx: Context, seed_path: SeedPath, us: np.ndarray, modes: np.ndarray,
+                                ref: np.ndarray | None = None) -> Candidate:
+    """Stage 2 only, from controls us (T, m) under fixed modes (T,) (for example a KDRRT plan).
+
+    The candidate's ``stage1`` records the given trajectory (status ``skipped``)."""
+    system, problem = ctx.system, ctx.problem
+    us, modes = np.asarray(us, float), np.asarray(modes, int)
+    T = len(modes)
+    xs = system.rollout(ctx.x0, us, modes)
+    if ref is None:
+        ref = xs
+    s1 = Stage1Result(xs=xs, us=us, p=np.eye(system.n_modes)[modes], modes=modes, one_hot=True,
+                      outer_iterations=0, iterations=0, c_st=0.0, seconds=0.0,
+                      record=StageRecord(StageStatus.SKIPPED, reason="modes and controls given"),
+                      last=None)
+    return _finish(ctx, seed_path, T, s1, ref)
+
+
+def _finish(ctx: Context, seed_path: SeedPath, T: int, s1: Stage1Result, ref: np.ndarray) -> Candidate:
+    """Stage 2 from a stage-1 result; keep the cheaper valid of the two trajectories."""
+    system, problem, opts = ctx.system, ctx.problem, ctx.options
+    x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
     feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
     s2 = solve_stage2(system, x0, goal, tol, s1.modes, s1.us, ref, feas, opts.stage2, opts.weights)
     # the stage-1 trajectory is kept only when it is a valid solution and cheaper (restoration
@@ -217,6 +247,37 @@ def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarra
         if not (best.success and (not c2.success or best.cost < c2.cost)):
             best = c2
     return best
+
+
+def solve_from_trajectory(problem: Problem, xs: np.ndarray, us: np.ndarray, modes: np.ndarray,
+                          options: SolveOptions = SolveOptions(), how: str = "stage1",
+                          method: str = "chddp") -> Result:
+    """The pipeline initialised with a given trajectory (for example a KDRRT plan): xs (T+1, n),
+    us (T, m), modes (T,).
+
+    how: ``"stage1"`` runs stage 1 tracking xs with its modes as the starting p, then stage 2;
+    ``"stage2"`` keeps the modes and runs stage 2 from us directly. Regions are seeded along xs.
+    """
+    if how not in ("stage1", "stage2"):
+        raise ValueError(f"how: 'stage1' or 'stage2', got {how!r}")
+    t_start = time.perf_counter()
+    system, env = problem.make_system(), problem.environment()
+    xs, us, modes = np.asarray(xs, float), np.asarray(us, float), np.asarray(modes, int)
+    pts = system.config(xs)[:, :2]
+    sp = seed_from_points(env, pts, system.circumradius + options.seed_margin, "trajectory")
+    t = time.perf_counter()
+    regions = compute_regions(env, 0.0, seed_points=densify(pts, options.densify_step),
+                              coverage_target=options.coverage_target, max_regions=options.max_regions,
+                              seed=options.seed, cache_dir=options.cache_dir)
+    timings = dict(regions=time.perf_counter() - t, seed=0.0)
+    ctx = Context(problem, system, env, regions, options)
+    if how == "stage1":
+        c = solve_candidate(ctx, sp, len(modes), p_init=np.eye(system.n_modes)[modes], ref=xs, us_init=us)
+    else:
+        c = solve_candidate_fixed_modes(ctx, sp, us, modes)
+    timings.update(stage1=c.stage1.record.seconds, stage2=c.stage2.record.seconds)
+    timings["total"] = time.perf_counter() - t_start
+    return _result(problem, system, method, options.seed, [c], [sp], timings)
 
 
 def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
@@ -282,9 +343,15 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
             candidates.append(replace(c, note=f"{how}; {c.note}".rstrip("; ")))
             if c.success:
                 break
+    timings["total"] = time.perf_counter() - t_start
+    return _result(problem, system, "chddp", options.seed, candidates, seeds, timings)
+
+
+def _result(problem: Problem, system: HybridSystem, method: str, seed: int, candidates: list,
+            seeds: list, timings: dict) -> Result:
+    """The best candidate as a Result (successful ones first, then the least bad), all kept."""
     ok = [c for c in candidates if c.success]
     best = min(ok or candidates, key=lambda c: (not c.collision.collision_free, not c.reached_goal, c.cost))
-    timings["total"] = time.perf_counter() - t_start
     if ok:
         status, reason = SolveStatus.SOLVED, ""
     elif not best.collision.collision_free:
@@ -294,7 +361,7 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     else:
         status = SolveStatus.GOAL_NOT_REACHED
         reason = f"goal error {np.round(best.goal_error, 3).tolist()} above tolerance"
-    return Result(problem=problem.name, method="chddp", seed=options.seed, status=status, cost=best.cost,
+    return Result(problem=problem.name, method=method, seed=seed, status=status, cost=best.cost,
                   cost_terms=best.cost_terms, reached_goal=best.reached_goal, goal_error=best.goal_error,
                   collision_free=best.collision.collision_free, min_clearance=best.collision.min_clearance,
                   horizon=len(best.us), dt=system.dt, timings=timings, xs=best.xs, us=best.us,

@@ -25,7 +25,7 @@ from shapely import Polygon
 from .environment import Environment, buffer_outer
 from .paths import polyline_length
 
-__all__ = ["SeedPath", "homotopy_paths", "rrt_path", "winding_angles", "path_is_free"]
+__all__ = ["SeedPath", "homotopy_paths", "rrt_path", "winding_angles", "path_is_free", "seed_from_points"]
 
 _SIG_DECIMALS = 3
 
@@ -79,6 +79,13 @@ def path_is_free(env: Environment, points: np.ndarray, inflation: float) -> bool
 
 def _sig_key(h: np.ndarray) -> tuple[float, ...]:
     return tuple(np.round(h, _SIG_DECIMALS).tolist())
+
+
+def seed_from_points(env: Environment, points: np.ndarray, inflation: float, source: str) -> SeedPath:
+    """A SeedPath (with its h-signature) from any planar polyline (N, 2), e.g. a planner's path."""
+    pts = np.asarray(points, float).reshape(-1, 2)
+    sig = _sig_key(winding_angles(pts, _reference_points(env, inflation)))
+    return SeedPath(pts, polyline_length(pts), sig, source)
 
 
 def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int = 3,
@@ -259,5 +266,4 @@ def _rrt(env, start_xy, goal_xy, inflation, time_limit, ob, og) -> SeedPath | No
         pts = raw
         if not path_is_free(env, pts, inflation):
             return None
-    sig = _sig_key(winding_angles(pts, _reference_points(env, inflation)))
-    return SeedPath(pts, polyline_length(pts), sig, "rrt")
+    return seed_from_points(env, pts, inflation, "rrt")
