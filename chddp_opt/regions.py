@@ -44,6 +44,7 @@ __all__ = [
     "polytope_vertices",
     "region_polygon",
     "convex_pieces",
+    "obstacle_pieces",
 ]
 
 TOL = 1e-9
@@ -468,7 +469,8 @@ def compute_regions(
 
 
 # ---------------------------------------------------------------------------- patch regions
-def _obstacle_pieces(env: Environment) -> list[Polygon]:
+def obstacle_pieces(env: Environment) -> list[Polygon]:
+    """The environment's obstacles split into convex pieces (cached on the environment)."""
     key = ("convex_pieces",)
     if key not in env._cache:
         env._cache[key] = [piece for o in env.obstacles for piece in convex_pieces(o)]
@@ -490,7 +492,7 @@ def separating_region(env: Environment, shape: Polygon, margin: float = _MARGIN
         return None
     A = [np.array([1.0, 0.0]), np.array([-1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.0, -1.0])]
     b = [x1, -x0, y1, -y0]
-    for piece in _obstacle_pieces(env):
+    for piece in obstacle_pieces(env):
         if shape.intersects(piece):
             return None
         p_shape, p_obst = np.asarray(shapely.shortest_line(shape, piece).coords)
