@@ -1,34 +1,75 @@
-"""CasADi functions compiled to C once and cached on disk.
+"""CasADi functions compiled to C once and cached on disk, a cache that heals itself.
 
 Per-knot functions (dynamics, cost and their derivatives) are generated as C, compiled with the
 system C compiler into a shared library named by a hash of the function, and loaded back with
 ``casadi.external``. A second run finds the library and does not recompile. Mapping over the horizon
 (``Function.map``) happens on the loaded function, so one library serves every horizon length.
 
-Where no C compiler is present the plain CasADi virtual machine is used (same results, slower) and
-a one-line warning says so once.
+What can go wrong, and what happens then (each at most one warning line, ``CompiledCodeWarning``):
+
+* **Damaged library** (truncated, emptied, garbage, bit flips): every library has a checksum file
+  beside it (``NAME.so.sha256``); a library whose bytes do not match it, or whose ELF segments
+  reach past the end of the file, is never handed to ``dlopen`` (mapping a truncated library
+  kills the process with SIGBUS) and is rebuilt. A library that loads is also evaluated once on a
+  fixed random input and compared with CasADi's virtual machine; a wrong answer means rebuild.
+* **Compiler missing, failing or lying** (exits 0 but writes garbage): the output is verified the
+  same way *before* it enters the cache; if it fails, the function runs on CasADi's virtual
+  machine (same results, slower) and nothing is cached.
+* **Cache folder not writable** (read-only, or ``HOME`` is a file or read-only): libraries are
+  built in a private temporary folder removed at exit; if there is none, the virtual machine.
+* **Interrupted builds**: each build works in its own ``tmp-build-*`` folder inside the cache
+  and publishes by ``os.replace`` (checksum first, then library), so concurrent first runs on one
+  empty cache never see half a library; build folders older than ``STALE_BUILD_SECONDS`` (left by
+  a killed process) are swept.
 """
 
 from __future__ import annotations
 
+import atexit
 import hashlib
 import os
 import shutil
+import struct
 import subprocess
 import tempfile
+import time
 import warnings
 from pathlib import Path
 
 import casadi as ca
+import numpy as np
 
-_warned_no_compiler = False
+__all__ = ["compile_function", "cache_dir", "CompiledCodeWarning", "STALE_BUILD_SECONDS"]
+
+#: build folders in the cache older than this (seconds) belong to a dead process and are removed
+STALE_BUILD_SECONDS = 3600.0
+#: a compiler taking longer than this (seconds) on one function counts as failed
+COMPILE_TIMEOUT = 600.0
+_BUILD_PREFIX = "tmp-build-"
+
 _loaded: dict[str, ca.Function] = {}
+_warned: set[str] = set()
+_fallback: list[Path | None] = []  # [] = not made yet; [None] = none could be made
+
+
+class CompiledCodeWarning(UserWarning):
+    """Compiled code is not used as intended (one line: what happened and what is used instead)."""
+
+
+class _BuildFailed(Exception):
+    """The compiler failed or produced a library that does not compute the function."""
 
 
 def cache_dir() -> Path:
     """Folder of compiled libraries: ``$CHDDP_CACHE`` or ``~/.cache/chddp_opt``."""
     root = os.environ.get("CHDDP_CACHE") or os.path.join(os.path.expanduser("~"), ".cache", "chddp_opt")
     return Path(root) / f"casadi-{ca.__version__}"
+
+
+def _warn_once(kind: str, message: str) -> None:
+    if kind not in _warned:
+        _warned.add(kind)
+        warnings.warn(message, CompiledCodeWarning, stacklevel=3)
 
 
 def _compiler() -> str | None:
@@ -38,33 +79,221 @@ def _compiler() -> str | None:
     return None
 
 
+# --------------------------------------------------------------------------------------------
+# checks made before a library is loaded, and after
+# --------------------------------------------------------------------------------------------
+
+def _digest(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _sidecar(lib: Path) -> Path:
+    return lib.with_name(lib.name + ".sha256")
+
+
+def _elf_complete(path: Path) -> bool:
+    """True when ``path`` is an ELF file whose loadable segments and section table lie inside it.
+
+    ``dlopen`` maps segments with mmap; touching a page past the end of a truncated file raises
+    SIGBUS, which no Python code can catch, so this must hold before loading. Non-ELF platforms
+    (Mach-O, PE) are left to the checksum.
+    """
+    try:
+        size = path.stat().st_size
+        with open(path, "rb") as fh:
+            head = fh.read(64)
+            if head[:4] != b"\x7fELF":
+                return not _is_elf_platform()
+            is64, little = head[4] == 2, head[5] == 1
+            end = "<" if little else ">"
+            if is64:
+                phoff, shoff = struct.unpack_from(end + "QQ", head, 32)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(end + "HHHH", head, 54)
+            else:
+                phoff, shoff = struct.unpack_from(end + "II", head, 28)
+                phentsize, phnum, shentsize, shnum = struct.unpack_from(end + "HHHH", head, 42)
+            if phnum == 0 or phoff + phnum * phentsize > size or shoff + shnum * shentsize > size:
+                return False
+            fh.seek(phoff)
+            table = fh.read(phnum * phentsize)
+        for i in range(phnum):
+            entry = table[i * phentsize:(i + 1) * phentsize]
+            if is64:
+                p_type, _, p_offset, _, _, p_filesz = struct.unpack_from(end + "IIQQQQ", entry)
+            else:
+                p_type, p_offset, _, _, p_filesz = struct.unpack_from(end + "IIIII", entry)
+            if p_type == 1 and p_offset + p_filesz > size:  # PT_LOAD past the end
+                return False
+        return True
+    except (OSError, struct.error):
+        return False
+
+
+def _is_elf_platform() -> bool:
+    import sys
+    return not (sys.platform == "darwin" or sys.platform.startswith("win"))
+
+
+def _intact(lib: Path) -> bool:
+    """The library matches its checksum file and is structurally complete (safe to dlopen)."""
+    try:
+        want = _sidecar(lib).read_text().strip()
+        return bool(want) and _digest(lib) == want and _elf_complete(lib)
+    except OSError:
+        return False
+
+
+def _probe(f: ca.Function) -> list[ca.DM]:
+    """Fixed pseudo-random inputs for ``f`` (the same in every process)."""
+    rng = np.random.default_rng(20240611)
+    return [ca.DM(f.sparsity_in(i), rng.uniform(-0.9, 0.9, f.nnz_in(i))) for i in range(f.n_in())]
+
+
+def _agrees(g: ca.Function, f: ca.Function) -> bool:
+    """``g`` computes what ``f`` computes on the probe input (NaN where f has NaN)."""
+    try:
+        if g.n_in() != f.n_in() or g.n_out() != f.n_out():
+            return False
+        args = _probe(f)
+        want, got = f.call(args), g.call(args)
+        for a, b in zip(want, got):
+            a, b = np.asarray(ca.DM(a).full(), float), np.asarray(ca.DM(b).full(), float)
+            if a.shape != b.shape:
+                return False
+            scale = 1.0 + float(np.max(np.abs(a[np.isfinite(a)]), initial=0.0))
+            if not np.allclose(a, b, rtol=1e-8, atol=1e-10 * scale, equal_nan=True):
+                return False
+        return True
+    except Exception:  # noqa: BLE001 - any failure of the library means: do not use it
+        return False
+
+
+def _load(lib: Path, name: str, f: ca.Function) -> ca.Function | None:
+    """The verified function from ``lib``, or None (not loaded, or computes something else)."""
+    try:
+        g = ca.external(name, str(lib))
+    except Exception:  # noqa: BLE001 - casadi raises RuntimeError on any dlopen failure
+        return None
+    return g if _agrees(g, f) else None
+
+
+# --------------------------------------------------------------------------------------------
+# building
+# --------------------------------------------------------------------------------------------
+
+def _sweep(folder: Path) -> None:
+    """Remove build folders left by killed processes (older than STALE_BUILD_SECONDS)."""
+    now = time.time()
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return
+    for p in entries:
+        if not p.name.startswith("tmp"):
+            continue
+        try:
+            if now - p.stat().st_mtime < STALE_BUILD_SECONDS:
+                continue  # possibly another process's build in progress
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p, ignore_errors=True)
+            else:
+                p.unlink()
+        except OSError:
+            pass
+
+
+def _build(f: ca.Function, folder: Path, lib: Path, cc: str) -> ca.Function:
+    """Compile ``f`` in a private folder under ``folder``, verify it, publish it as ``lib``.
+
+    Raises OSError when ``folder`` is not writable, _BuildFailed when the compiler fails or its
+    output does not compute ``f``.
+    """
+    folder.mkdir(parents=True, exist_ok=True)
+    _sweep(folder)
+    with tempfile.TemporaryDirectory(dir=folder, prefix=_BUILD_PREFIX) as tmp:
+        src_name = lib.stem + ".c"
+        gen = ca.CodeGenerator(src_name, {"with_header": False})
+        gen.add(f)
+        gen.generate(tmp + os.sep)
+        # a unique file name per build: dlopen returns an already-open library by name, so a
+        # rebuilt library must not be loaded from the path of a damaged one in this process
+        out = Path(tmp) / lib.name
+        try:
+            proc = subprocess.run([cc, "-O2", "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / src_name), "-lm"],
+                                  capture_output=True, text=True, timeout=COMPILE_TIMEOUT)
+        except (OSError, subprocess.TimeoutExpired) as e:
+            raise _BuildFailed(f"{cc} could not run ({type(e).__name__})") from None
+        if proc.returncode != 0:
+            first = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[0][:120]
+            raise _BuildFailed(f"{cc} failed: {first}")
+        if not out.is_file() or not _elf_complete(out):
+            raise _BuildFailed(f"{cc} wrote no usable library")
+        g = _load(out, f.name(), f)
+        if g is None:
+            raise _BuildFailed(f"the library {cc} built does not compute {f.name()}")
+        side = Path(tmp) / "sum"
+        side.write_text(_digest(out) + "\n")
+        for p in (out, side):
+            os.chmod(p, 0o644)
+        # checksum first, then the library: a reader that sees the library sees its checksum
+        os.replace(side, _sidecar(lib))
+        os.replace(out, lib)
+    return g
+
+
+def _fallback_dir() -> Path | None:
+    """A private temporary cache folder for this process (removed at exit), or None."""
+    if not _fallback:
+        try:
+            d = Path(tempfile.mkdtemp(prefix="chddp_opt-cache-"))
+            atexit.register(shutil.rmtree, d, True)
+            _fallback.append(d)
+        except OSError:
+            _fallback.append(None)
+    return _fallback[0]
+
+
 def compile_function(f: ca.Function) -> ca.Function:
-    """Return ``f`` compiled to native code (cached on disk), or ``f`` itself without a compiler."""
-    global _warned_no_compiler
+    """Return ``f`` compiled to native code (cached on disk), or ``f`` itself (virtual machine)
+    when no working compiler or writable folder exists; see the module docstring."""
     key = hashlib.sha256(f.serialize().encode()).hexdigest()[:20]
     if key in _loaded:
         return _loaded[key]
     cc = _compiler()
     if cc is None or os.environ.get("CHDDP_NO_COMPILE"):
-        if not _warned_no_compiler:
-            warnings.warn("chddp_opt: no C compiler found; using CasADi's virtual machine (slower)",
-                          stacklevel=2)
-            _warned_no_compiler = True
+        _warn_once("no compiler", "chddp_opt: no C compiler found; using CasADi's virtual machine (slower)")
         _loaded[key] = f
         return f
-    folder = cache_dir()
-    folder.mkdir(parents=True, exist_ok=True)
-    lib = folder / f"{f.name()}_{key}.so"
-    if not lib.exists():
-        with tempfile.TemporaryDirectory(dir=folder) as tmp:
-            src_name = f"{f.name()}_{key}.c"
-            gen = ca.CodeGenerator(src_name, {"with_header": False})
-            gen.add(f)
-            gen.generate(tmp + os.sep)
-            out = Path(tmp) / "lib.so"
-            subprocess.run([cc, "-O2", "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / src_name), "-lm"],
-                           check=True, capture_output=True)
-            os.replace(out, lib)  # atomic: concurrent processes never load a half-written library
-    g = ca.external(f.name(), str(lib))
+    home = cache_dir()
+    name = f"{f.name()}_{key}.so"
+    lib = home / name
+    if lib.exists():
+        g = _load(lib, f.name(), f) if _intact(lib) else None
+        if g is not None:
+            _loaded[key] = g
+            return g
+        _warn_once("damaged", f"chddp_opt: damaged compiled library {lib.name} in {home}; rebuilding it")
+    g, compiler_failed = None, False
+    for folder in (home, None):
+        if folder is None:
+            folder = _fallback_dir()
+            if folder is None:
+                break
+            _warn_once("unwritable", f"chddp_opt: cache folder {home} is not writable; "
+                                     f"compiling into a temporary folder for this run")
+        try:
+            g = _build(f, folder, folder / name, cc)
+            break
+        except OSError:
+            continue
+        except _BuildFailed as e:
+            _warn_once("compiler", f"chddp_opt: {e}; using CasADi's virtual machine (slower)")
+            compiler_failed = True
+            break
+    if g is None:
+        if not compiler_failed:
+            _warn_once("no folder", "chddp_opt: no writable folder for compiled code; "
+                                    "using CasADi's virtual machine (slower)")
+        g = f
     _loaded[key] = g
     return g

@@ -1,36 +1,363 @@
-"""Compiled code is cached on disk: a second load does not recompile."""
+"""The compiled-code cache: reused across runs, and healing every damage of issue 10.
+
+Each failure of the issue is reproduced first (a truncated, empty or garbage library, a failing or
+lying compiler, an unwritable cache, a HOME that is a file, stale build folders, concurrent first
+runs). Damage that could kill the process (SIGBUS on a truncated library) is exercised in a
+subprocess, so a regression shows as a failed assertion on its exit status, not a dead pytest.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import stat
+import subprocess
+import sys
+import textwrap
+import time
+import warnings
+from pathlib import Path
 
 import casadi as ca
 import numpy as np
+import pytest
 
 from chddp_opt import compiled
 
+PROBE_NAME = "cache_probe"
 
-def test_second_load_reuses_the_library(tmp_path, monkeypatch):
-    monkeypatch.setenv("CHDDP_CACHE", str(tmp_path))
-    monkeypatch.setattr(compiled, "_loaded", {})
+
+def _probe_function(name: str = PROBE_NAME) -> ca.Function:
     x = ca.SX.sym("x", 2)
-    f = ca.Function("cache_probe", [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[0] ** 2)])
-    g = compiled.compile_function(f)
-    libs = list(tmp_path.rglob("*.so"))
-    assert len(libs) == 1
-    mtime = libs[0].stat().st_mtime_ns
-    monkeypatch.setattr(compiled, "_loaded", {})  # as in a new process
-    h = compiled.compile_function(f)
-    assert list(tmp_path.rglob("*.so")) == libs and libs[0].stat().st_mtime_ns == mtime
-    v = np.array([0.3, -1.2])
-    np.testing.assert_allclose(np.asarray(g(v)).ravel(), np.asarray(f(v)).ravel(), rtol=1e-15)
-    np.testing.assert_allclose(np.asarray(h(v)).ravel(), np.asarray(f(v)).ravel(), rtol=1e-15)
+    return ca.Function(name, [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[0] ** 2)])
 
 
-def test_without_compiler_falls_back_to_the_virtual_machine(monkeypatch):
-    monkeypatch.setenv("CHDDP_NO_COMPILE", "1")
+@pytest.fixture
+def fresh(monkeypatch, tmp_path):
+    """An empty cache in tmp_path and a process that has loaded nothing and warned nothing."""
+    cache = tmp_path / "cache"
+    monkeypatch.setenv("CHDDP_CACHE", str(cache))
+    monkeypatch.delenv("CHDDP_NO_COMPILE", raising=False)
+    monkeypatch.delenv("CC", raising=False)
     monkeypatch.setattr(compiled, "_loaded", {})
-    monkeypatch.setattr(compiled, "_warned_no_compiler", False)
-    x = ca.SX.sym("x")
-    f = ca.Function("vm_probe", [x], [x * 3])
-    import warnings
+    monkeypatch.setattr(compiled, "_warned", set())
+    monkeypatch.setattr(compiled, "_fallback", [])
+    return cache
+
+
+def _new_process(monkeypatch) -> None:
+    """Forget what this process loaded and warned about, as a new process would."""
+    monkeypatch.setattr(compiled, "_loaded", {})
+    monkeypatch.setattr(compiled, "_warned", set())
+
+
+def _compile(f: ca.Function) -> tuple[ca.Function, list[str]]:
     with warnings.catch_warnings(record=True) as w:
         warnings.simplefilter("always")
         g = compiled.compile_function(f)
-    assert g is f and any("virtual machine" in str(m.message) for m in w)
+    return g, [str(m.message) for m in w if issubclass(m.category, compiled.CompiledCodeWarning)]
+
+
+def _assert_computes(g: ca.Function, f: ca.Function) -> None:
+    for v in ([0.3, -1.2], [2.0, 0.5]):
+        np.testing.assert_allclose(np.asarray(g(v)).ravel(), np.asarray(f(v)).ravel(), rtol=1e-14)
+
+
+def _libs(cache: Path) -> list[Path]:
+    return sorted(cache.rglob("*.so"))
+
+
+def _leftovers(cache: Path) -> list[str]:
+    return sorted(p.name for p in cache.rglob("tmp*"))
+
+
+def _script(tmp_path: Path, name: str, body: str) -> str:
+    path = tmp_path / name
+    path.write_text("#!/bin/sh\n" + body)
+    path.chmod(0o755)
+    return str(path)
+
+
+# --------------------------------------------------------------------------------------------
+# the cache works
+# --------------------------------------------------------------------------------------------
+
+def test_second_load_reuses_the_library(fresh, monkeypatch):
+    f = _probe_function()
+    g, warned = _compile(f)
+    assert not warned
+    libs = _libs(fresh)
+    assert len(libs) == 1 and compiled._intact(libs[0])  # a checksum file beside it
+    mtime = libs[0].stat().st_mtime_ns
+    _new_process(monkeypatch)
+    h, warned = _compile(f)
+    assert not warned and h is not f
+    assert _libs(fresh) == libs and libs[0].stat().st_mtime_ns == mtime  # not rebuilt
+    _assert_computes(g, f)
+    _assert_computes(h, f)
+    assert _leftovers(fresh) == []
+    assert stat.S_IMODE(libs[0].stat().st_mode) == 0o644
+
+
+def test_without_compiler_falls_back_to_the_virtual_machine(fresh, monkeypatch):
+    monkeypatch.setenv("CHDDP_NO_COMPILE", "1")
+    f = ca.Function("vm_probe", [ca.SX.sym("x")], [ca.SX.sym("x") * 0 + 3])
+    g, warned = _compile(f)
+    assert g is f and len(warned) == 1 and "virtual machine" in warned[0]
+
+
+# --------------------------------------------------------------------------------------------
+# damaged libraries are rebuilt (issue 10: truncated -> bus error; empty/garbage -> traceback)
+# --------------------------------------------------------------------------------------------
+
+_CHILD = textwrap.dedent("""
+    import warnings, numpy as np, casadi as ca
+    from chddp_opt import compiled
+    warnings.simplefilter("always")
+    x = ca.SX.sym("x", 2)
+    f = ca.Function("cache_probe", [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[0] ** 2)])
+    g = compiled.compile_function(f)
+    print("native" if g is not f else "vm", float(g([0.3, -1.2])[0]))
+""")
+
+
+def _child(cache: Path, **env: str) -> subprocess.CompletedProcess:
+    e = {**os.environ, "CHDDP_CACHE": str(cache), **env}
+    e.pop("CHDDP_NO_COMPILE", None)
+    return subprocess.run([sys.executable, "-c", _CHILD], capture_output=True, text=True, timeout=120, env=e)
+
+
+def test_truncated_library_is_rebuilt_not_a_bus_error(tmp_path):
+    cache = tmp_path / "cache"
+    first = _child(cache)
+    assert first.returncode == 0 and first.stdout.startswith("native"), first.stderr
+    (lib,) = _libs(cache)
+    data = lib.read_bytes()
+    lib.write_bytes(data[: len(data) // 2])  # truncated: mmap past the end is SIGBUS
+    second = _child(cache)
+    assert second.returncode == 0, f"exit {second.returncode} (-7 is SIGBUS): {second.stderr}"
+    assert second.stdout == first.stdout
+    assert "damaged" in second.stderr and "Traceback" not in second.stderr
+    assert lib.read_bytes() == data and compiled._intact(lib)  # healed
+    third = _child(cache)
+    assert third.returncode == 0 and "damaged" not in third.stderr and third.stdout == first.stdout
+
+
+def _rewrite(lib: Path, data: bytes) -> None:
+    """Replace the file's bytes through a new inode: this process still maps the old one, and
+    changing a mapped library in place would crash it (the subprocess test above does that)."""
+    lib.unlink()
+    lib.write_bytes(data)
+
+
+def _truncate(lib: Path) -> None:
+    _rewrite(lib, lib.read_bytes()[:3000])
+
+
+def _empty(lib: Path) -> None:
+    _rewrite(lib, b"")
+
+
+def _garbage(lib: Path) -> None:
+    _rewrite(lib, os.urandom(lib.stat().st_size))
+
+
+def _garbage_with_matching_checksum(lib: Path) -> None:
+    _garbage(lib)
+    compiled._sidecar(lib).write_text(compiled._digest(lib))  # passes the checksum, not dlopen
+
+
+def _bit_flip(lib: Path) -> None:
+    data = bytearray(lib.read_bytes())
+    data[len(data) // 2] ^= 0xFF
+    _rewrite(lib, bytes(data))
+
+
+def _no_checksum(lib: Path) -> None:
+    compiled._sidecar(lib).unlink()  # e.g. a library from before checksums
+
+
+def _another_function(lib: Path) -> None:
+    """A valid library with its checksum that computes something else (reused cache, bad key)."""
+    x = ca.SX.sym("x", 2)
+    other = ca.Function(PROBE_NAME, [x], [ca.vertcat(ca.cos(x[0]) * x[1], x[0] ** 3)])
+    folder = lib.parent / "other"
+    compiled._build(other, folder, folder / lib.name, compiled._compiler())
+    _rewrite(lib, (folder / lib.name).read_bytes())
+    shutil.copy(compiled._sidecar(folder / lib.name), compiled._sidecar(lib))
+    shutil.rmtree(folder)
+
+
+DAMAGE = [_truncate, _empty, _garbage, _garbage_with_matching_checksum, _bit_flip, _no_checksum,
+          _another_function]
+
+
+@pytest.mark.parametrize("damage", DAMAGE, ids=[d.__name__.strip("_") for d in DAMAGE])
+def test_damaged_library_heals_on_the_next_run(fresh, monkeypatch, damage):
+    f = _probe_function()
+    _compile(f)
+    (lib,) = _libs(fresh)
+    damage(lib)
+    _new_process(monkeypatch)
+    g, warned = _compile(f)
+    assert g is not f, "fell back to the virtual machine instead of rebuilding"
+    _assert_computes(g, f)
+    assert len(warned) == 1 and "damaged" in warned[0] and "\n" not in warned[0]
+    assert compiled._intact(lib) and _leftovers(fresh) == []
+    _new_process(monkeypatch)
+    h, warned = _compile(f)  # healed: the run after loads it silently
+    assert not warned
+    _assert_computes(h, f)
+
+
+# --------------------------------------------------------------------------------------------
+# failing or lying compilers (issue 10: traceback, and the garbage stayed in the cache)
+# --------------------------------------------------------------------------------------------
+
+def _failing(tmp_path: Path) -> str:
+    return _script(tmp_path, "cc_fails", "echo 'cc_fails: internal compiler error' >&2\nexit 1\n")
+
+
+def _garbage_writer(tmp_path: Path) -> str:
+    # finds the -o argument and writes garbage there, then claims success
+    return _script(tmp_path, "cc_lies", 'while [ $# -gt 0 ]; do if [ "$1" = -o ]; then '
+                                        'head -c 20000 /dev/urandom > "$2"; fi; shift; done\nexit 0\n')
+
+
+def _wrong_code(tmp_path: Path) -> str:
+    # a real library, valid ELF, computing cos where the function says sin
+    real = shutil.which("gcc") or shutil.which("cc")
+    return _script(tmp_path, "cc_wrong", f'exec {real} -Dsin=cos "$@"\n')
+
+
+def _empty_writer(tmp_path: Path) -> str:
+    return _script(tmp_path, "cc_empty", 'while [ $# -gt 0 ]; do if [ "$1" = -o ]; then '
+                                         ': > "$2"; fi; shift; done\nexit 0\n')
+
+
+COMPILERS = [_failing, _garbage_writer, _wrong_code, _empty_writer]
+
+
+@pytest.mark.parametrize("bad_cc", COMPILERS, ids=[c.__name__.strip("_") for c in COMPILERS])
+def test_bad_compiler_falls_back_to_the_virtual_machine_and_caches_nothing(fresh, monkeypatch, tmp_path,
+                                                                           bad_cc):
+    if bad_cc is _wrong_code and not (shutil.which("gcc") or shutil.which("cc")):
+        pytest.skip("needs a real C compiler")
+    monkeypatch.setenv("CC", bad_cc(tmp_path))
+    f = _probe_function()
+    g, warned = _compile(f)
+    assert g is f  # the virtual machine
+    assert len(warned) == 1 and "virtual machine" in warned[0] and "\n" not in warned[0], warned
+    assert _libs(fresh) == [] and _leftovers(fresh) == []
+    # the real compiler is back: the next run builds a real library
+    monkeypatch.delenv("CC")
+    _new_process(monkeypatch)
+    h, warned = _compile(f)
+    assert h is not f and not warned
+    _assert_computes(h, f)
+    assert len(_libs(fresh)) == 1
+
+
+# --------------------------------------------------------------------------------------------
+# unwritable cache, HOME a file (issue 10: traceback)
+# --------------------------------------------------------------------------------------------
+
+def _unwritable(tmp_path: Path) -> Path:
+    """A folder this process cannot create files in (chmod for users; a sysfs path for root)."""
+    d = tmp_path / "readonly"
+    d.mkdir()
+    d.chmod(0o500)
+    try:
+        (d / "probe").touch()
+    except OSError:
+        return d / "cache"
+    d.chmod(0o700)
+    alt = Path("/sys/chddp_opt_cache_probe")
+    try:
+        alt.mkdir()
+    except OSError:
+        return alt / "cache"
+    alt.rmdir()
+    pytest.skip("no unwritable folder can be made here")
+
+
+@pytest.mark.parametrize("how", ["read_only_cache", "home_is_a_file", "cache_under_a_file"])
+def test_unwritable_cache_falls_back_to_a_temporary_folder(fresh, monkeypatch, tmp_path, how):
+    if how == "read_only_cache":
+        monkeypatch.setenv("CHDDP_CACHE", str(_unwritable(tmp_path)))
+    elif how == "home_is_a_file":
+        home = tmp_path / "home"
+        home.write_text("not a folder")
+        monkeypatch.delenv("CHDDP_CACHE")
+        monkeypatch.setenv("HOME", str(home))
+    else:
+        (tmp_path / "file").write_text("")
+        monkeypatch.setenv("CHDDP_CACHE", str(tmp_path / "file" / "cache"))
+    f, f2 = _probe_function(), _probe_function("cache_probe_two")
+    g, warned = _compile(f)
+    g2, warned2 = _compile(f2)
+    assert g is not f and g2 is not f2  # still compiled, in a temporary folder
+    _assert_computes(g, f)
+    assert len(warned) == 1 and "not writable" in warned[0] and "\n" not in warned[0]
+    assert warned2 == []  # one line per process, not per function
+    (tmp,) = compiled._fallback
+    assert tmp is not None and len(list(tmp.glob("*.so"))) == 2
+
+
+def test_no_writable_folder_at_all_uses_the_virtual_machine(fresh, monkeypatch, tmp_path):
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("CHDDP_CACHE", str(tmp_path / "file" / "cache"))
+    monkeypatch.setattr(compiled, "_fallback", [None])  # TMPDIR unusable as well
+    f = _probe_function()
+    g, warned = _compile(f)
+    assert g is f and len(warned) == 1 and "virtual machine" in warned[0]
+
+
+def test_read_only_cache_with_a_good_library_is_used(fresh, monkeypatch):
+    f = _probe_function()
+    _compile(f)
+    (lib,) = _libs(fresh)
+    fresh.chmod(0o500)
+    lib.parent.chmod(0o500)
+    try:
+        _new_process(monkeypatch)
+        g, warned = _compile(f)
+    finally:
+        lib.parent.chmod(0o755)
+        fresh.chmod(0o755)
+    assert g is not f and not warned
+
+
+# --------------------------------------------------------------------------------------------
+# build folders: swept when stale, never left by a concurrent first run
+# --------------------------------------------------------------------------------------------
+
+def test_stale_build_folders_are_swept(fresh):
+    folder = compiled.cache_dir()
+    folder.mkdir(parents=True)
+    old, recent = folder / "tmp-build-dead", folder / "tmpabc123"
+    for d in (old, recent):
+        d.mkdir()
+        (d / "x.c").write_text("int x;")
+    (folder / "tmpold_other").mkdir()
+    past = time.time() - 2 * compiled.STALE_BUILD_SECONDS
+    for d in (old, folder / "tmpold_other"):
+        os.utime(d, (past, past))
+    g, _ = _compile(_probe_function())
+    assert not old.exists() and not (folder / "tmpold_other").exists()
+    assert recent.exists()  # may be another process's build in progress
+    assert len(_libs(fresh)) == 1
+
+
+def test_concurrent_first_runs_share_one_empty_cache(tmp_path):
+    cache = tmp_path / "cache"
+    env = {**os.environ, "CHDDP_CACHE": str(cache)}
+    env.pop("CHDDP_NO_COMPILE", None)
+    procs = [subprocess.Popen([sys.executable, "-c", _CHILD], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                              text=True, env=env) for _ in range(4)]
+    outs = [p.communicate(timeout=180) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1] for o in outs]
+    assert all(o[0].startswith("native") for o in outs) and len({o[0] for o in outs}) == 1
+    assert not any("damaged" in o[1] or "Traceback" in o[1] for o in outs)
+    (lib,) = _libs(cache)
+    assert compiled._intact(lib) and _leftovers(cache) == []
