@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import os
 from pathlib import Path
 
 import numpy as np
@@ -363,3 +364,194 @@ def test_random_problem_seeds_differ_and_options():
     assert q.n == 2 and len(q.obstacles) == 4 and q.workspace == ((0.0, 0.0), (6.0, 6.0))
     r = random_problem(3, system="dubins_gears", n_obstacles=8)
     assert r.n == 3 and len(r.obstacles) == 8
+
+
+# --------------------------------------------------------------------------------------------
+# limits (issue 10: input that passed validation and then crashed or never ended)
+# --------------------------------------------------------------------------------------------
+
+from chddp_opt.problem import LIMITS  # noqa: E402
+
+
+def _yaml_text(**changes) -> str:
+    d = copy.deepcopy(VALID)
+    d.update(changes)
+    return yaml.safe_dump(d, sort_keys=False)
+
+
+def _one_line_error(call) -> ProblemError:
+    with pytest.raises(ProblemError) as ei:
+        call()
+    msg = str(ei.value)
+    assert "\n" not in msg and len(msg) < 300, msg
+    return ei.value
+
+
+def _alias_bomb(levels: int = 9, fan: int = 10) -> str:
+    """The classic "billion laughs": 10^9 strings from a few hundred bytes of YAML."""
+    lines = ["l0: &l0 [" + ", ".join(['"lol"'] * fan) + "]"]
+    for i in range(1, levels):
+        lines.append(f"l{i}: &l{i} [" + ", ".join([f"*l{i - 1}"] * fan) + "]")
+    return "\n".join(lines) + "\n"
+
+
+def test_billion_laughs_is_rejected_before_it_is_expanded(tmp_path):
+    bomb = _alias_bomb()
+    assert len(bomb.encode()) < 1000  # the issue's bomb was 757 bytes and grew past 2 GB
+    f = _write(tmp_path, _yaml_text() + bomb)
+    err = _one_line_error(lambda: load_problem(f))
+    assert err.field == str(f) and "aliases are expanded" in str(err)
+
+
+def test_small_alias_use_still_works(tmp_path):
+    f = _write(tmp_path, "system: box_pushing\nworkspace: [[0, 0], [10, 10]]\nstart: [1.0, 1.0, 0.0]\n"
+                         "goal: [9.0, 9.0, 1.5]\ngoal_tolerance: [&t 0.15, *t, 0.2]\n")
+    assert load_problem(f).goal_tolerance.tolist() == [0.15, 0.15, 0.2]
+
+
+@pytest.mark.parametrize("doc, words", [
+    ("obstacles: " + "[" * 500 + "]" * 500, "nested deeper"),                 # RecursionError before
+    ("obstacles: &o [*o]", "recursive alias"),
+    ("a: &a [[[[[[[[[[1]]]]]]]]]]\nb: &b [*a, *a]\nc: &c [*b]\nd: &d [*c]\ne: &e [*d]\nf: &f [*e]\n"
+     "g: &g [*f]\nh: &h [*g]\ni: &i [*h]\nj: &j [*i]\nk: &k [*j]\nl: &l [*k]\nm: &m [*l]\nn: &n [*m]\n"
+     "o: &o [*n]\np: &p [*o]\nq: &q [*p]\nr: &r [*q]\ns: &s [*r]\nt: &t [*s]\nu: &u [*t]\nv: &v [*u]\n"
+     "w: &w [*v]\nx: &x [*w]\ny: &y [*x]\nz: &z [*y]\n", "nested deeper"),  # deep only through aliases
+])
+def test_deep_or_recursive_yaml_rejected(tmp_path, doc, words):
+    f = _write(tmp_path, _yaml_text() + doc + "\n")
+    err = _one_line_error(lambda: load_problem(f))
+    assert err.field == str(f) and words in str(err)
+
+
+def test_huge_integer_literal_rejected(tmp_path):
+    f = _write(tmp_path, _yaml_text().replace("horizon: 100", "horizon: " + "9" * 400))  # OverflowError before
+    err = _one_line_error(lambda: load_problem(f))
+    assert err.field == "horizon"
+    f = _write(tmp_path, _yaml_text().replace("horizon: 100", "horizon: " + "9" * 5000))  # beyond int()'s limit
+    err = _one_line_error(lambda: load_problem(f))
+    assert err.field == str(f)
+
+
+@pytest.mark.parametrize("kind", ["dev_zero", "folder", "fifo", "too_large", "not_utf8"])
+def test_problem_path_must_be_a_small_regular_file(tmp_path, kind):
+    if kind == "dev_zero":
+        path = Path("/dev/zero")  # read without bound before
+        if not path.exists():
+            pytest.skip("no /dev/zero")
+    elif kind == "folder":
+        path = tmp_path
+    elif kind == "fifo":
+        path = tmp_path / "fifo.yaml"
+        os.mkfifo(path)  # opening it waited for a writer
+    elif kind == "too_large":
+        path = _write(tmp_path, _yaml_text() + "#" * (LIMITS["file_bytes"] + 10) + "\n")
+    else:
+        path = tmp_path / "latin1.yaml"
+        path.write_bytes(_yaml_text().encode() + b"# caf\xe9\n")
+    err = _one_line_error(lambda: load_problem(path))
+    assert err.field == str(path)
+    words = {"dev_zero": "not a regular file", "folder": "not a regular file", "fifo": "not a regular file",
+             "too_large": "larger than", "not_utf8": "UTF-8"}[kind]
+    assert words in str(err), str(err)
+
+
+LIMIT_CASES = [
+    # (id, mutate, field): each passed validation before and then crashed, hung or overflowed
+    ("dt 1e308", _set("dt", 1e308), "dt"),
+    ("dt tiny", _set("dt", 1e-300), "dt"),
+    ("horizon 100000", _set("horizon", 100000), "horizon"),
+    ("horizon 1e300", _set("horizon", 1e300), "horizon"),
+    ("width 1e308", _set("system_params", {"width": 1e308}), "system_params.width"),
+    ("width 1e-300", _set("system_params", {"width": 1e-300}), "system_params.width"),
+    ("width string nan", _set("system_params", {"width": "nan"}), "system_params.width"),
+    ("width list", _set("system_params", {"width": [1, 2]}), "system_params.width"),
+    ("width bool", _set("system_params", {"width": True}), "system_params.width"),
+    ("workspace 1e308", _set("workspace", [[-1e308, -1e308], [1e308, 1e308]]), "workspace[0][0]"),
+    ("workspace sliver", _set("workspace", [[0, 0], [10, 1e-9]]), "workspace"),
+    ("start huge", _set("start", [1.0, 1.0, 1e300]), "start[2]"),
+    ("tolerance huge", _set("goal_tolerance", [0.1, 0.1, 1e300]), "goal_tolerance[2]"),
+    ("obstacle vertex 1e308", _set("obstacles", [[[5, 5], [1e308, 5], [6, 6]]]), "obstacles[0][1][0]"),
+    ("1000 vertices", _set("obstacles", [[[5 + 0.5 * np.cos(t), 5 + 0.5 * np.sin(t)]
+                                          for t in np.linspace(0, 6.28, 1000, endpoint=False)]]), "obstacles[0]"),
+    ("too many obstacles", _set("obstacles", [[[0.1 * i, 9.5], [0.1 * i + 0.05, 9.5], [0.1 * i, 9.6]]
+                                              for i in range(101)]), "obstacles"),
+    ("too many vertices in all", _set("obstacles", [[[5 + 0.1 * np.cos(t) + (i % 3) * 0.5, 8 + 0.1 * np.sin(t) + (i // 3) * 0.3]
+                                                      for t in np.linspace(0, 6.28, 90, endpoint=False)]
+                                                     for i in range(5)]), "obstacles"),
+    ("footprint outside workspace", _set("start", [0.1, 1.0, 0.0]), "start"),
+    ("workspace smaller than footprint", _set("workspace", [[0, 0], [0.3, 10]]), "start"),
+    ("mode_switch_cost negative", _set("mode_switch_cost", -1), "mode_switch_cost"),
+    ("mode_switch_cost string", _set("mode_switch_cost", "free"), "mode_switch_cost"),
+    ("mode_switch_cost huge", _set("mode_switch_cost", 1e300), "mode_switch_cost"),
+    ("name with newline", _set("name", "a\nb"), "name"),
+    ("name huge", _set("name", "x" * 10000), "name"),
+]
+
+
+@pytest.mark.parametrize("mutate, field", [c[1:] for c in LIMIT_CASES], ids=[c[0] for c in LIMIT_CASES])
+def test_limits_one_line_error_naming_the_field(mutate, field):
+    d = copy.deepcopy(VALID)
+    mutate(d)
+    if field.startswith("start") or field == "workspace":
+        d["obstacles"] = []
+    err = _one_line_error(lambda: parse_problem(d))
+    assert err.field == field, str(err)
+
+
+SYSTEM_LIMIT_CASES = [
+    ("gears string nan", "dubins_gears", {"gears": [1.0, "nan", -0.5]}, "system_params.gears[1]"),
+    ("gears string inf", "dubins_gears", {"gears": [1.0, "inf"]}, "system_params.gears[1]"),
+    ("200 gears", "dubins_gears", {"gears": [1.0 + 0.01 * i for i in range(200)]}, "system_params.gears"),
+    ("gears not a list", "dubins_gears", {"gears": 1.0}, "system_params.gears"),
+    ("modes 100000", "hybrid_integrator", {"modes": 100000}, "system_params.modes"),
+    ("modes 1e308", "hybrid_integrator", {"modes": 1e308}, "system_params.modes"),
+    ("max_speed 1e308", "hybrid_integrator", {"max_speed": 1e308}, "system_params.max_speed"),
+]
+
+
+@pytest.mark.parametrize("system, params, field", [c[1:] for c in SYSTEM_LIMIT_CASES],
+                         ids=[c[0] for c in SYSTEM_LIMIT_CASES])
+def test_system_param_limits(system, params, field):
+    n = 2 if system == "hybrid_integrator" else 3
+    d = {"system": system, "system_params": params, "workspace": [[0, 0], [10, 10]],
+         "start": [1.0] * n, "goal": [9.0] * n}
+    err = _one_line_error(lambda: parse_problem(d))
+    assert err.field == field, str(err)
+
+
+def test_values_at_the_limits_are_accepted():
+    d = copy.deepcopy(VALID)
+    d.update(dt=LIMITS["dt"][1], horizon=LIMITS["horizon"], mode_switch_cost=LIMITS["mode_switch_cost"])
+    d["system_params"] = {"width": "5e-1", "length": 0.5}  # exponent strings are numbers
+    p = parse_problem(d)
+    assert p.horizon == LIMITS["horizon"] and p.system_params["width"] == 0.5
+    q = parse_problem({"system": "hybrid_integrator", "system_params": {"modes": LIMITS["modes"]},
+                       "workspace": [[-1e4, -1e4], [1e4, 1e4]], "start": [0, 0], "goal": [1, 1]})
+    assert q.make_system().n_modes == LIMITS["modes"]
+    r = parse_problem({"system": "dubins_gears", "system_params": {"gears": [1.0] * 3 + [-1.0] * 13},
+                       "workspace": [[0, 0], [10, 10]], "start": [1, 1, 0], "goal": [9, 9, 0]})
+    assert r.make_system().n_modes == 16
+
+
+def test_limits_table_is_documented():
+    doc = parse_problem.__module__ and __import__("chddp_opt.problem", fromlist=["x"]).__doc__
+    assert "LIMITS" in doc
+    for key in ("file_bytes", "yaml_depth", "yaml_values", "obstacles", "obstacle_vertices", "total_vertices",
+                "coordinate", "horizon", "dt", "modes", "param_list", "param_magnitude", "mode_switch_cost"):
+        assert key in LIMITS
+
+
+def test_mode_switch_cost_optional_and_round_trips(tmp_path):
+    assert parse_problem(copy.deepcopy(VALID)).mode_switch_cost is None  # the system's default
+    d = copy.deepcopy(VALID)
+    d["mode_switch_cost"] = "1e-1"
+    p = parse_problem(d)
+    assert p.mode_switch_cost == 0.1 and isinstance(p.mode_switch_cost, float)
+    assert p.to_dict()["mode_switch_cost"] == 0.1 and parse_problem(p.to_dict()) == p
+    save_problem(p, tmp_path / "m.yaml")
+    assert load_problem(tmp_path / "m.yaml").mode_switch_cost == 0.1
+    q = parse_problem(copy.deepcopy(VALID))
+    save_problem(q, tmp_path / "n.yaml")
+    assert "mode_switch_cost" not in (tmp_path / "n.yaml").read_text()
+    assert load_problem(tmp_path / "n.yaml") == q
+    assert parse_problem({**copy.deepcopy(VALID), "mode_switch_cost": 0}).mode_switch_cost == 0.0
