@@ -401,3 +401,123 @@ def plot_history(path: str | os.PathLike, history: Sequence[dict], *, title: str
         ax.set_title(title)
     fig.tight_layout()
     return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+
+
+# --------------------------------------------------------------------------------------------
+# method comparison (chddp compare): trajectories side by side, cost bars with error bars
+# --------------------------------------------------------------------------------------------
+
+def _draw_mode_path(ax, xs: np.ndarray, modes: np.ndarray | None, system, *,
+                    footprint_every: int = 10) -> set[int]:
+    """Draw states xs (T+1, n) as segments coloured by modes (T,) and outline the footprint every
+    ``footprint_every`` knots (and at the end). Returns the modes drawn."""
+    xs = np.atleast_2d(np.asarray(xs, float))
+    T = len(xs) - 1
+    if T < 0 or len(xs) == 0:
+        return set()
+    P = _positions(xs, system)
+    md = np.zeros(max(T, 0), int) if modes is None else np.asarray(modes, int).reshape(-1)[:T]
+    if T > 0:
+        segs = np.stack([P[:-1], P[1:]], axis=1)  # (T, 2, 2)
+        ax.add_collection(LineCollection(segs, colors=[mode_color(a) for a in md], linewidths=2.0,
+                                         zorder=5, capstyle="round"))
+    if system is not None and hasattr(system, "footprint_world") and footprint_every > 0:
+        knots = list(range(0, T + 1, int(footprint_every)))
+        if knots[-1] != T:
+            knots.append(T)
+        for k in knots:
+            a = md[min(k, T - 1)] if T > 0 else 0
+            _footprint_outline(ax, system, xs[k], mode_color(a), lw=0.7, alpha=0.6)
+    return {int(a) for a in np.unique(md)} if T > 0 else set()
+
+
+def plot_comparison(path: str | os.PathLike, env_workspace: Workspace, obstacles: Sequence[Any],
+                    panels: Sequence[dict], system: Any = None, *, start=None, goal=None,
+                    title: str = "", panel_size: float = 4.5, dpi: int = 100,
+                    footprint_every: int = 10) -> str:
+    """Write a PNG with one panel per method, side by side, on the same environment.
+
+    panels: dicts with ``title`` (str) and ``xs`` ((T+1, n) states, or None / empty for a method
+    without a trajectory, drawn as an empty panel saying so) and ``modes`` ((T,) ints: the colour
+    of each segment, ``mode_color``). start, goal: states (n,) or positions (2,) drawn in every
+    panel. One legend of the modes used, below the panels. Returns the path.
+    """
+    bounds = _bounds(env_workspace)
+    k = max(1, len(panels))
+    w, h = bounds[2] - bounds[0], bounds[3] - bounds[1]
+    fig = Figure(figsize=(panel_size * k, panel_size * h / max(w, 1e-9) + 1.2), dpi=dpi)
+    used: set[int] = set()
+    for i, panel in enumerate(panels or [dict(title="", xs=None)]):
+        ax = fig.add_subplot(1, k, i + 1)
+        _draw_environment(ax, bounds, obstacles)
+        xs = panel.get("xs")
+        if xs is not None and len(xs):
+            used |= _draw_mode_path(ax, xs, panel.get("modes"), system, footprint_every=footprint_every)
+        else:
+            ax.text(0.5, 0.5, "no trajectory", transform=ax.transAxes, ha="center", va="center",
+                    fontsize=10, zorder=9, bbox=dict(facecolor="white", alpha=0.8, edgecolor="none"))
+        for state, color, marker in ((start, START_COLOR, "o"), (goal, GOAL_COLOR, "*")):
+            if state is None:
+                continue
+            state = np.asarray(state, float).reshape(-1)
+            pos = _positions(state[None, :], system)[0] if len(state) > 2 else state[:2]
+            if system is not None and len(state) == getattr(system, "n", -1):
+                _footprint_outline(ax, system, state, color, lw=1.4, alpha=1.0, zorder=7)
+            ax.plot(pos[0], pos[1], marker, color=color, markersize=10 if marker == "*" else 7,
+                    markeredgecolor="black", markeredgewidth=0.6, zorder=8)
+        ax.set_title(str(panel.get("title", "")), fontsize=9)
+        if i > 0:
+            ax.set_ylabel("")
+    handles = [Line2D([], [], color=mode_color(a), linewidth=2.2, label=_mode_label(system, a))
+               for a in sorted(used)]
+    handles += [Line2D([], [], marker="o", linestyle="none", color=START_COLOR, markeredgecolor="black",
+                       label="start"),
+                Line2D([], [], marker="*", linestyle="none", color=GOAL_COLOR, markeredgecolor="black",
+                       markersize=9, label="goal")]
+    fig.legend(handles=handles, loc="lower center", ncol=min(6, len(handles)), fontsize=8,
+               frameon=False)
+    if title:
+        fig.suptitle(title)
+    fig.subplots_adjust(left=0.06, right=0.98, top=0.88 if title else 0.93, bottom=0.2, wspace=0.25)
+    return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+
+
+def plot_cost_bars(path: str | os.PathLike, groups: Sequence[str], methods: Sequence[str],
+                   means: np.ndarray, errors: np.ndarray, *, ylabel: str = "cost",
+                   title: str = "", log: bool = False, figsize: tuple[float, float] | None = None,
+                   dpi: int = 100) -> str:
+    """Grouped bar chart (the CHDDP paper's cost figure): one group per problem, one bar per
+    method (colour ``mode_color(j)`` for method j), error bars. Returns the path.
+
+    means, errors: (G, M) for G = len(groups) problems and M = len(methods); NaN means no value
+    (no bar, and "n/a" written at its place). errors are drawn as +- error (for example the
+    standard error of the mean).
+    """
+    means = np.asarray(means, float).reshape(len(groups), len(methods))
+    errors = np.asarray(errors, float).reshape(len(groups), len(methods))
+    G, M = means.shape
+    figsize = figsize or (max(5.0, 1.2 + G * (0.5 + 0.45 * M)), 4.2)
+    fig, ax = _figure(figsize, dpi)
+    width = 0.8 / max(M, 1)
+    x = np.arange(G)
+    for j, m in enumerate(methods):
+        pos = x - 0.4 + width * (j + 0.5)
+        ok = np.isfinite(means[:, j])
+        err = np.where(np.isfinite(errors[:, j]), errors[:, j], 0.0)
+        ax.bar(pos[ok], means[ok, j], width * 0.92, yerr=err[ok], capsize=3, color=mode_color(j),
+               edgecolor="black", linewidth=0.5, label=m, zorder=3,
+               error_kw=dict(elinewidth=1.0, ecolor="black"))
+        for p in pos[~ok]:
+            ax.text(p, 0.0, "n/a", rotation=90, ha="center", va="bottom", fontsize=7, zorder=4)
+    ax.set_xticks(x)
+    ax.set_xticklabels(list(groups), rotation=20 if G > 3 else 0, ha="right" if G > 3 else "center",
+                       fontsize=8)
+    if log:
+        ax.set_yscale("log")
+    ax.set_ylabel(ylabel)
+    ax.grid(True, axis="y", alpha=0.3, zorder=0)
+    ax.legend(fontsize=8, ncol=min(4, M))
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
