@@ -1,28 +1,97 @@
 """The ``chddp`` command (SPEC 7).
 
-    chddp solve PROBLEM.yaml [--method chddp] [--seed N] [--out DIR] [--plot] [--animate]
+    chddp solve PROBLEM.yaml [--method chddp|kdrrt|kdrrt+chddp|miqp] [--seed N] [--out DIR]
+                [--plot] [--animate] [--time-limit S] [--quiet] [--debug]
     chddp bench speed [--json]
     chddp bench pipeline [--json] [--runs N] [PROBLEM.yaml ...]
 
-Exit codes of ``solve``: 0 solved, 1 no solution (one-line reason on stderr), 2 bad input.
+Exit codes (``EXIT_*``): 0 solved; 1 no solution (one-line reason on stderr); 2 bad input (one
+line naming what is wrong, nothing written); 3 internal error (one line with the path of a
+traceback log, or the traceback itself with ``--debug``); 130 interrupted (SIGINT), 143
+terminated (SIGTERM), both after removing this run's temporary files.
+
+With ``--out DIR``: figures and ``result.json`` are rendered into a private temporary folder in
+DIR, given the permissions a new file gets (0644 under the usual umask), and moved into place,
+figures first and ``result.json`` last, so DIR never holds a half-written file and never a
+``result.json`` whose claim the exit code contradicts. If a figure cannot be written the run
+exits 2 and leaves no file of this run.
+
+stderr carries at most two lines per message: every Python warning (the library's own and those
+of numpy, numba, matplotlib...) is printed as one line ``chddp: warning: ...``; OMPL and Drake
+logging is limited to errors. A closed stdout (``chddp solve ... | head -1``) is not an error.
 """
 
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
+import math
 import os
+import shutil
+import signal
 import sys
 import tempfile
+import traceback
+import warnings
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any, Iterator
 
 from . import METHODS
+
+EXIT_SOLVED, EXIT_NO_SOLUTION, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
+EXIT_SIGINT, EXIT_SIGTERM = 130, 143
+SEED_RANGE = (0, 2**31 - 1)  # OMPL and IRIS take 32-bit seeds
+FIGURES = {"plot": "solution.png", "animate": "solution.gif"}
+
+# user-facing reasons of exit 1, by result status (the pipeline's own reasons name its stages)
+_NO_SOLUTION = {
+    "no_path": "no collision-free path connects start and goal (the goal may be enclosed, "
+               "or the passages are narrower than the footprint)",
+    "collision": "every trajectory found collides with an obstacle; the passages may be too narrow "
+                 "for the footprint",
+    "goal_not_reached": "the best collision-free trajectory ends outside the goal tolerance{err}; "
+                        "a longer horizon or a larger goal_tolerance may help",
+    "not_found": "no trajectory was found within the search budget",
+    "time_limit": "the time limit ran out before a valid trajectory was found",
+}
 
 
 class _Parser(argparse.ArgumentParser):
     def error(self, message):  # one line and exit 2, like every other bad input
-        print(f"chddp: error: {message}", file=sys.stderr)
-        sys.exit(2)
+        _err(f"chddp: error: {message}")
+        sys.exit(EXIT_BAD_INPUT)
+
+
+class _Terminated(BaseException):
+    """SIGTERM, raised in the main thread like KeyboardInterrupt is for SIGINT (a BaseException,
+    so library code that catches Exception still unwinds and cleans up)."""
+
+
+class _BadOutput(Exception):
+    """--out cannot be written (exit 2)."""
+
+
+def _seed(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    lo, hi = SEED_RANGE
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
+    return v
+
+
+def _time_limit(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected seconds, got {text!r}") from None
+    if not (math.isfinite(v) and v > 0):
+        raise argparse.ArgumentTypeError(f"must be a positive finite number of seconds, got {text}")
+    return v
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -31,17 +100,120 @@ def _parser() -> argparse.ArgumentParser:
     s = sub.add_parser("solve", help="solve a problem file")
     s.add_argument("problem")
     s.add_argument("--method", default="chddp", choices=METHODS)
-    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--seed", type=_seed, default=0, help=f"random seed in [{SEED_RANGE[0]}, {SEED_RANGE[1]}]")
     s.add_argument("--out", default=None, help="folder for result.json and figures")
     s.add_argument("--plot", action="store_true", help="write DIR/solution.png")
     s.add_argument("--animate", action="store_true", help="write DIR/solution.gif")
+    s.add_argument("--time-limit", type=_time_limit, default=None, metavar="S",
+                   help="wall-clock budget in seconds (positive)")
     s.add_argument("--quiet", action="store_true")
+    s.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("which", choices=("speed", "pipeline"))
     b.add_argument("--json", action="store_true")
     b.add_argument("--runs", type=int, default=5)
+    b.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     b.add_argument("problems", nargs="*")
     return p
+
+
+# --------------------------------------------------------------------------------------------
+# output streams: quiet on a closed pipe, one line per warning
+# --------------------------------------------------------------------------------------------
+
+def _write(stream_name: str, text: str) -> None:
+    stream = getattr(sys, stream_name)
+    try:
+        stream.write(text + "\n")
+        stream.flush()
+    except BrokenPipeError:
+        # the reader went away (``| head -1``): drop the rest of this stream, keep working
+        try:
+            devnull = os.open(os.devnull, os.O_WRONLY)
+            os.dup2(devnull, stream.fileno())
+            os.close(devnull)
+        except (OSError, ValueError, AttributeError):
+            setattr(sys, stream_name, open(os.devnull, "w"))  # noqa: SIM115 - lives to exit
+    except (OSError, ValueError):
+        pass
+
+
+def _out(text: str) -> None:
+    _write("stdout", text)
+
+
+def _err(text: str) -> None:
+    _write("stderr", text)
+
+
+def _one_line(text: str, limit: int = 300) -> str:
+    line = " ".join(str(text).split())
+    return line if len(line) <= limit else line[: limit - 3] + "..."
+
+
+@contextmanager
+def _quiet_libraries() -> Iterator[None]:
+    """Every Python warning as one line (restored after)."""
+    seen: set[str] = set()
+    old_show = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        text = str(message)
+        own = text.startswith("chddp_opt: ")  # this library's warnings say so; others get their category
+        text = text[len("chddp_opt: "):] if own else text
+        origin = "" if own else f"{category.__name__}: "
+        msg = _one_line(f"chddp: warning: {origin}{text}")
+        if msg not in seen:  # the same warning from a loop: once
+            seen.add(msg)
+            _err(msg)
+
+    warnings.showwarning = show
+    os.environ.setdefault("NUMBA_DISABLE_PERFORMANCE_WARNINGS", "1")
+    try:
+        yield
+    finally:
+        warnings.showwarning = old_show
+
+
+def _quiet_native_logs() -> None:
+    """Drake logs through spdlog straight to stderr (OMPL's level is set by seeds.py itself)."""
+    try:
+        from pydrake.common import set_log_level
+        set_log_level("err")
+    except Exception:  # noqa: BLE001 - Drake absent or without logging control
+        pass
+
+
+@contextmanager
+def _signals() -> Iterator[None]:
+    """SIGTERM raises _Terminated in the main thread (SIGINT already raises KeyboardInterrupt), so
+    ``finally`` blocks and temporary folders clean up; a second signal during clean-up is ignored."""
+    import threading
+
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def on_term(signum, frame):
+        signal.signal(signal.SIGTERM, signal.SIG_IGN)
+        raise _Terminated()
+
+    old = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, old)
+
+
+# --------------------------------------------------------------------------------------------
+# writing results
+# --------------------------------------------------------------------------------------------
+
+def _new_file_mode() -> int:
+    """Permissions of every file a run writes: 0644 less the umask (0644 under umask 022)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o644 & ~mask
 
 
 def write_json_atomic(path: Path, data: dict) -> None:
@@ -51,7 +223,7 @@ def write_json_atomic(path: Path, data: dict) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             json.dump(data, f, indent=1, allow_nan=False)
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results are meant to be shared
+        os.chmod(tmp, _new_file_mode())  # mkstemp creates 0600; results are meant to be shared
         os.replace(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
@@ -59,62 +231,149 @@ def write_json_atomic(path: Path, data: dict) -> None:
         raise
 
 
+def _check_out(out: Path, args) -> str | None:
+    """Why --out cannot take this run's files, or None (checked before solving)."""
+    if out.exists() and not out.is_dir():
+        return f"{out} exists and is not a folder"
+    names = ["result.json"] + [FIGURES[k] for k in FIGURES if getattr(args, k)]
+    for name in names:
+        target = out / name
+        if target.exists() and not target.is_file():
+            return f"cannot write {target}: it exists and is not a regular file"
+    parent = out
+    while not parent.exists():
+        parent = parent.parent
+    if not parent.is_dir() or not os.access(parent, os.W_OK | os.X_OK):
+        return f"cannot write to {out}: {parent} is not a writable folder"
+    return None
+
+
+def _write_outputs(out: Path, problem, result, args) -> None:
+    """Figures, then result.json, each complete or absent; raises _BadOutput on an OSError."""
+    mode = _new_file_mode()
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(dir=out, prefix=".chddp-tmp-"))
+    except OSError as e:
+        raise _BadOutput(f"cannot write to {out}: {e.strerror or e}") from None
+    moved: list[Path] = []
+    try:
+        files = []
+        wanted = [k for k in FIGURES if getattr(args, k)]
+        if len(result.xs):
+            if "plot" in wanted:
+                _plot(problem, result, staging / FIGURES["plot"])
+                files.append(FIGURES["plot"])
+            if "animate" in wanted:
+                _animate(problem, result, staging / FIGURES["animate"])
+                files.append(FIGURES["animate"])
+        write_json_atomic(staging / "result.json", result.to_json())
+        for name in files + ["result.json"]:
+            os.chmod(staging / name, mode)
+        for name in wanted:  # a figure of an earlier run must not sit beside this result
+            stale = out / FIGURES[name]
+            if FIGURES[name] not in files and stale.is_file():
+                stale.unlink()
+        for name in files + ["result.json"]:  # result.json last: it is the record of the run
+            os.replace(staging / name, out / name)
+            moved.append(out / name)
+    except OSError as e:
+        for p in moved:
+            if p.name != "result.json":
+                try:
+                    p.unlink()
+                except OSError:
+                    pass
+        where = f" {e.filename}" if getattr(e, "filename", None) else f" to {out}"
+        raise _BadOutput(f"cannot write{where}: {e.strerror or e}") from None
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _plot(problem, result, path: Path) -> None:
+    from .plotting import plot_solution
+
+    system = problem.make_system()
+    plot_solution(path, problem.workspace, list(problem.obstacles), regions=result.regions,
+                  seed_paths=[s.points for s in result.seed_paths], xs=result.xs, modes=result.modes,
+                  system=system, title=f"{problem.name}: cost {result.cost:.4g}",
+                  start=problem.start, goal=problem.goal)
+
+
+def _animate(problem, result, path: Path) -> None:
+    from .plotting import animate_solution
+
+    animate_solution(path, problem.workspace, list(problem.obstacles), result.xs,
+                     result.modes, problem.make_system(), title=problem.name, goal=problem.goal)
+
+
+def _no_solution_reason(result) -> str:
+    status = getattr(result.status, "value", str(result.status))
+    text = _NO_SOLUTION.get(status)
+    if text is None:
+        return f"no solution ({status.replace('_', ' ')})"
+    err = ""
+    try:
+        import numpy as np
+        ge = np.asarray(result.goal_error, float)
+        if ge.size and np.all(np.isfinite(ge)):
+            err = f" (goal error {np.round(ge, 3).tolist()})"
+    except Exception:  # noqa: BLE001 - the reason is still useful without it
+        pass
+    return text.format(err=err)
+
+
+# --------------------------------------------------------------------------------------------
+# commands
+# --------------------------------------------------------------------------------------------
+
 def _solve(args) -> int:
     from .problem import ProblemError, load_problem
 
     try:
         problem = load_problem(args.problem)
     except ProblemError as e:
-        print(f"chddp: {e}", file=sys.stderr)
-        return 2
-    except OSError as e:
-        print(f"chddp: {args.problem}: {e.strerror or e}", file=sys.stderr)
-        return 2
-    if args.out and Path(args.out).exists() and not Path(args.out).is_dir():
-        print(f"chddp: --out: {args.out} exists and is not a folder", file=sys.stderr)
-        return 2
-    if args.method != "chddp":
-        print(f"chddp: method {args.method!r} is not available in this version (use chddp)", file=sys.stderr)
-        return 2
-    from .compiled import cache_dir
-    from .pipeline import SolveOptions, solve
+        _err(f"chddp: {e}")
+        return EXIT_BAD_INPUT
+    out = Path(args.out) if args.out else None
+    if out is not None:
+        why = _check_out(out, args)
+        if why:
+            _err(f"chddp: --out: {why}")
+            return EXIT_BAD_INPUT
 
-    options = SolveOptions(seed=args.seed, cache_dir=str(cache_dir() / "iris"))
-    result = solve(problem, options)
+    import chddp_opt
+
+    from .compiled import writable_folder
+    from .pipeline import SolveOptions
+
+    _quiet_native_logs()
+    iris = writable_folder("iris")
+    options = SolveOptions(seed=args.seed, cache_dir=None if iris is None else str(iris))
+    try:
+        result = chddp_opt.solve(problem, options, method=args.method, seed=args.seed,
+                                 time_limit=args.time_limit)
+    except (ImportError, NotImplementedError) as e:
+        if args.method == "chddp":
+            raise
+        _err(_one_line(f"chddp: --method: {args.method} is not available in this version "
+                       f"({type(e).__name__}: {e}); use --method chddp"))
+        return EXIT_BAD_INPUT
+    except ProblemError as e:  # a method may reject what it cannot do with a problem
+        _err(f"chddp: {e}")
+        return EXIT_BAD_INPUT
     if not args.quiet:
-        print(result)
-    if args.out:
-        out = Path(args.out)
+        _out(str(result))
+    if out is not None:
         try:
-            write_json_atomic(out / "result.json", result.to_json())
-            if args.plot and len(result.xs):
-                _plot(problem, result, out)
-            if args.animate and len(result.xs):
-                _animate(problem, result, out)
-        except OSError as e:
-            print(f"chddp: --out: cannot write to {out}: {e.strerror or e}", file=sys.stderr)
-            return 2
+            _write_outputs(out, problem, result, args)
+        except _BadOutput as e:
+            _err(_one_line(f"chddp: --out: {e}"))
+            return EXIT_BAD_INPUT
     if not result.success:
-        print(f"chddp: no solution: {result.reason or result.status.value}", file=sys.stderr)
-        return 1
-    return 0
-
-
-def _plot(problem, result, out: Path) -> None:
-    from .plotting import plot_solution
-
-    system = problem.make_system()
-    plot_solution(out / "solution.png", problem.workspace, list(problem.obstacles), regions=result.regions,
-                  seed_paths=[s.points for s in result.seed_paths], xs=result.xs, modes=result.modes,
-                  system=system, title=f"{problem.name}: cost {result.cost:.4g}",
-                  start=problem.start, goal=problem.goal)
-
-
-def _animate(problem, result, out: Path) -> None:
-    from .plotting import animate_solution
-
-    animate_solution(out / "solution.gif", problem.workspace, list(problem.obstacles), result.xs,
-                     result.modes, problem.make_system(), title=problem.name, goal=problem.goal)
+        _err(_one_line(f"chddp: no solution: {_no_solution_reason(result)}"))
+        return EXIT_NO_SOLUTION
+    return EXIT_SOLVED
 
 
 def _bench(args) -> int:
@@ -124,40 +383,74 @@ def _bench(args) -> int:
         try:
             rows = bench.speed()
         except RuntimeError as e:
-            print(f"chddp: {e}", file=sys.stderr)
-            return 2
+            _err(_one_line(f"chddp: {e}"))
+            return EXIT_BAD_INPUT
         extra = dict(hddp=bench.hddp_speed(), memory=bench.peak_memory())
         if args.json:
-            print(json.dumps(rows))
-            print(json.dumps(extra), file=sys.stderr)
+            _out(json.dumps(rows))
+            _err(json.dumps(extra))
         else:
-            print(f"{'T':>6} {'ours us/knot/iter':>18} {'crocoddyl':>10} {'ratio':>7} {'cost ours':>12} {'cost croc':>12}")
+            _out(f"{'T':>6} {'ours us/knot/iter':>18} {'crocoddyl':>10} {'ratio':>7} {'cost ours':>12} {'cost croc':>12}")
             for r in rows:
-                print(f"{r['T']:>6} {r['ours_us_per_knot_iter']:>18.3f} {r['crocoddyl_us_per_knot_iter']:>10.3f} "
-                      f"{r['ratio']:>7.2f} {r['ours_cost']:>12.6f} {r['crocoddyl_cost']:>12.6f}")
+                _out(f"{r['T']:>6} {r['ours_us_per_knot_iter']:>18.3f} {r['crocoddyl_us_per_knot_iter']:>10.3f} "
+                     f"{r['ratio']:>7.2f} {r['ours_cost']:>12.6f} {r['crocoddyl_cost']:>12.6f}")
             h = extra["hddp"]
-            print(f"HDDP box pushing T={h['T']}: {h['hddp_ms_per_iter']:.3f} ms per iteration "
-                  f"({h['hddp_us_per_knot_iter']:.2f} us/knot/iter, {h['iterations']} iterations)")
+            _out(f"HDDP box pushing T={h['T']}: {h['hddp_ms_per_iter']:.3f} ms per iteration "
+                 f"({h['hddp_us_per_knot_iter']:.2f} us/knot/iter, {h['iterations']} iterations)")
             for m in extra["memory"]:
-                print(f"peak memory T={m['T']}: {m['peak_kib']:.0f} KiB ({m['bytes_per_knot']:.0f} B/knot)")
-        return 0
+                _out(f"peak memory T={m['T']}: {m['peak_kib']:.0f} KiB ({m['bytes_per_knot']:.0f} B/knot)")
+        return EXIT_SOLVED
     rows = bench.pipeline(args.problems or None, runs=args.runs)
     if args.json:
-        print(json.dumps(rows))
+        _out(json.dumps(rows))
     else:
-        print(f"{'problem':<20} {'total':>7} {'regions':>8} {'seed':>7} {'stage1':>7} {'stage2':>7}  success")
+        _out(f"{'problem':<20} {'total':>7} {'regions':>8} {'seed':>7} {'stage1':>7} {'stage2':>7}  success")
         for r in rows:
-            print(f"{r['problem']:<20} {r['median_total_s']:>7.2f} {r['regions_s']:>8.2f} {r['seed_s']:>7.3f} "
-                  f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f}  {r['success']}")
-    return 0
+            _out(f"{r['problem']:<20} {r['median_total_s']:>7.2f} {r['regions_s']:>8.2f} {r['seed_s']:>7.3f} "
+                 f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f}  {r['success']}")
+    return EXIT_SOLVED
+
+
+def _crash_log(exc: BaseException) -> Path | None:
+    """Write the traceback to a log file (cache logs folder, else the temp folder); its path."""
+    from .compiled import writable_folder
+
+    text = "".join(traceback.format_exception(exc))
+    stamp = datetime.datetime.now().strftime("%Y%m%d-%H%M%S")
+    for folder in (writable_folder("logs"), Path(tempfile.gettempdir())):
+        if folder is None:
+            continue
+        try:
+            fd, name = tempfile.mkstemp(dir=folder, prefix=f"chddp-error-{stamp}-", suffix=".log")
+            with os.fdopen(fd, "w") as fh:
+                fh.write(f"chddp {' '.join(sys.argv[1:])}\n{text}")
+            return Path(name)
+        except OSError:
+            continue
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
-    try:
-        return _solve(args) if args.command == "solve" else _bench(args)
-    except KeyboardInterrupt:
-        return 130
+    debug = getattr(args, "debug", False)
+    with _signals(), _quiet_libraries():
+        try:
+            return _solve(args) if args.command == "solve" else _bench(args)
+        except KeyboardInterrupt:
+            _err("chddp: interrupted")
+            return EXIT_SIGINT
+        except _Terminated:
+            _err("chddp: terminated")
+            return EXIT_SIGTERM
+        except Exception as e:  # noqa: BLE001 - every crash becomes exit 3 with a log
+            if debug:
+                _err("".join(traceback.format_exception(e)).rstrip())
+                _err("chddp: internal error (traceback above)")
+                return EXIT_INTERNAL
+            log = _crash_log(e)
+            where = f"traceback in {log}" if log else "no log could be written"
+            _err(_one_line(f"chddp: internal error: {type(e).__name__}: {e} ({where}; --debug prints it)", 500))
+            return EXIT_INTERNAL
 
 
 if __name__ == "__main__":

@@ -39,7 +39,7 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
-__all__ = ["compile_function", "cache_dir", "CompiledCodeWarning", "STALE_BUILD_SECONDS"]
+__all__ = ["compile_function", "cache_dir", "writable_folder", "CompiledCodeWarning", "STALE_BUILD_SECONDS"]
 
 #: build folders in the cache older than this (seconds) belong to a dead process and are removed
 STALE_BUILD_SECONDS = 3600.0
@@ -297,3 +297,23 @@ def compile_function(f: ca.Function) -> ca.Function:
         g = f
     _loaded[key] = g
     return g
+
+
+def writable_folder(name: str) -> Path | None:
+    """``cache_dir().parent / name`` created and writable (IRIS cache, logs), else the same name
+    in this process's temporary cache folder, else None."""
+    for root in (cache_dir().parent, None):
+        if root is None:
+            tmp = _fallback_dir()
+            if tmp is None:
+                return None
+            root = tmp
+        folder = root / name
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            with tempfile.NamedTemporaryFile(dir=folder, prefix=".probe-"):
+                pass
+            return folder
+        except OSError:
+            continue
+    return None

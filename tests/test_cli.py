@@ -360,3 +360,218 @@ def test_out_is_a_file_is_bad_input(tmp_path, capsys):
     assert rc == 2, f"exit {rc}, stderr {err!r}"
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not_a_dir.read_text() == "keep me"
+
+
+# ------------------------------------------------------------------------------------------
+# issue 10: exit codes 0/1/2/3, argument ranges, consistent output folders, one-line stderr
+# ------------------------------------------------------------------------------------------
+
+import os  # noqa: E402
+import stat  # noqa: E402
+import warnings  # noqa: E402
+
+import chddp_opt  # noqa: E402
+from chddp_opt import cli  # noqa: E402
+
+MAZE = PROBLEMS / "integrator_maze.yaml"  # the fastest shipped problem
+
+
+def _one_stderr_line(err: str) -> str:
+    lines = err.strip("\n").split("\n")
+    assert len(lines) == 1 and lines[0].strip(), f"stderr is not one line: {err!r}"
+    assert "Traceback" not in err
+    return lines[0]
+
+
+@pytest.mark.parametrize("seed", ["-1", "2147483648", "1.5", "abc"])
+def test_seed_out_of_range_is_bad_input(tmp_path, capsys, seed):
+    rc, _, err = _cli(["solve", MAZE, "--seed", seed, "--out", tmp_path / "o"], capsys)
+    assert rc == 2  # -1 and 2**31 gave tracebacks before
+    assert "--seed" in _one_stderr_line(err)
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize("limit", ["0", "-1", "nan", "inf", "soon"])
+def test_time_limit_must_be_positive_and_finite(capsys, limit):
+    rc, _, err = _cli(["solve", MAZE, f"--time-limit={limit}"], capsys)
+    assert rc == 2 and "--time-limit" in _one_stderr_line(err)
+
+
+def _spy_solve(monkeypatch, behaviour=None):
+    """Replace chddp_opt.solve; record its arguments; behaviour(problem) raises or returns."""
+    calls = []
+    real = chddp_opt.solve
+
+    def spy(problem, options=None, method="chddp", *, seed=None, time_limit=None):
+        calls.append(dict(method=method, seed=seed, time_limit=time_limit, options=options))
+        if behaviour is not None:
+            return behaviour(problem)
+        return real(problem, options, "chddp", seed=seed, time_limit=time_limit)
+
+    monkeypatch.setattr(chddp_opt, "solve", spy)
+    return calls
+
+
+def test_seed_and_time_limit_reach_the_solver(monkeypatch, capsys):
+    calls = _spy_solve(monkeypatch)
+    rc, _, err = _cli(["solve", MAZE, "--seed", "2147483647", "--time-limit", "30", "--quiet"], capsys)
+    assert rc == 0, err
+    (call,) = calls
+    assert call["seed"] == 2147483647 and call["time_limit"] == 30.0 and call["method"] == "chddp"
+    assert call["options"].seed == 2147483647
+
+
+@pytest.mark.parametrize("exc", [ImportError("No module named 'chddp_opt.baselines.miqp'"),
+                                 NotImplementedError("miqp is being written")])
+def test_method_not_available_is_bad_input(tmp_path, monkeypatch, capsys, exc):
+    def raise_(_):
+        raise exc
+    _spy_solve(monkeypatch, raise_)
+    rc, _, err = _cli(["solve", MAZE, "--method", "miqp", "--out", tmp_path / "o"], capsys)
+    assert rc == 2
+    assert "miqp is not available in this version" in _one_stderr_line(err)
+    assert not (tmp_path / "o" / "result.json").exists()
+
+
+def test_internal_error_exit_3_with_a_traceback_log(tmp_path, monkeypatch, capsys):
+    def crash(_):
+        raise ValueError("cannot convert float NaN to integer")  # the issue's gears crash, exit 1 before
+    _spy_solve(monkeypatch, crash)
+    monkeypatch.setenv("CHDDP_CACHE", str(tmp_path / "cache"))
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "result.json").write_text('{"problem": "previous"}')
+    rc, _, err = _cli(["solve", MAZE, "--out", out, "--plot"], capsys)
+    assert rc == 3, err  # not 1: a caller can tell a crash from an infeasible problem
+    line = _one_stderr_line(err)
+    assert line.startswith("chddp: internal error: ValueError: cannot convert float NaN to integer")
+    log = Path(line.split("traceback in ")[1].split(";")[0])
+    assert log.is_file() and log.parent == tmp_path / "cache" / "logs"
+    text = log.read_text()
+    assert "Traceback (most recent call last)" in text and "cannot convert float NaN" in text
+    assert (out / "result.json").read_text() == '{"problem": "previous"}'
+    assert sorted(p.name for p in out.iterdir()) == ["result.json"]
+
+
+def test_internal_error_with_debug_prints_the_traceback(monkeypatch, capsys):
+    def crash(_):
+        raise RuntimeError("boom")
+    _spy_solve(monkeypatch, crash)
+    rc, _, err = _cli(["solve", MAZE, "--debug"], capsys)
+    assert rc == 3
+    assert "Traceback (most recent call last)" in err and "RuntimeError: boom" in err
+    assert err.strip().splitlines()[-1] == "chddp: internal error (traceback above)"
+
+
+def test_figure_target_that_is_a_folder_is_bad_input_before_solving(tmp_path, monkeypatch, capsys):
+    """Before: exit 2 'cannot write ... Is a directory' after result.json said success true."""
+    calls = _spy_solve(monkeypatch)
+    out = tmp_path / "o"
+    (out / "solution.png").mkdir(parents=True)
+    rc, _, err = _cli(["solve", MAZE, "--out", out, "--plot", "--quiet"], capsys)
+    assert rc == 2 and "solution.png" in _one_stderr_line(err)
+    assert calls == []  # refused before solving
+    assert not (out / "result.json").exists()
+
+
+def test_figure_that_fails_at_the_end_leaves_no_contradicting_result(tmp_path, monkeypatch, capsys):
+    # the folder changes while solving: the pre-check passed, the move onto a folder fails
+    monkeypatch.setattr(cli, "_check_out", lambda out, args: None)
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "result.json").write_text('{"problem": "previous", "success": false}')
+    (out / "solution.gif").mkdir()
+    rc, _, err = _cli(["solve", MAZE, "--out", out, "--plot", "--animate", "--quiet"], capsys)
+    assert rc == 2 and "solution.gif" in _one_stderr_line(err)
+    assert (out / "result.json").read_text() == '{"problem": "previous", "success": false}'
+    assert sorted(p.name for p in out.iterdir()) == ["result.json", "solution.gif"]  # png removed again
+
+
+@pytest.mark.parametrize("umask", [0o022, 0o077])
+def test_figures_have_the_permissions_of_result_json(tmp_path, capsys, umask):
+    old = os.umask(umask)
+    try:
+        rc, _, err = _cli(["solve", MAZE, "--out", tmp_path / "o", "--plot", "--animate", "--quiet"], capsys)
+    finally:
+        os.umask(old)
+    assert rc == 0, err
+    modes = {p.name: stat.S_IMODE(p.stat().st_mode) for p in (tmp_path / "o").iterdir()}
+    assert set(modes) == {"result.json", "solution.png", "solution.gif"}
+    assert set(modes.values()) == {0o644 & ~umask}, modes  # figures were 0600 before
+
+
+def test_stale_figures_are_removed_when_no_trajectory_exists(tmp_path, capsys):
+    path = _write_problem(tmp_path, _enclosed_goal())
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "solution.png").write_bytes(b"old figure of another run")
+    rc, _, err = _cli(["solve", path, "--out", out, "--plot", "--quiet"], capsys)
+    assert rc == 1
+    rec = _strict_json(out / "result.json")
+    if rec["trajectory"]["x"]:
+        assert (out / "solution.png").read_bytes() != b"old figure of another run"
+    else:
+        assert not (out / "solution.png").exists()
+
+
+def test_no_solution_reason_is_in_user_words(tmp_path, capsys):
+    path = _write_problem(tmp_path, _enclosed_goal())
+    rc, _, err = _cli(["solve", path, "--quiet"], capsys)
+    assert rc == 1
+    line = _one_stderr_line(err)
+    assert line.startswith("chddp: no solution: ")
+    for internal in ("restored", "restoration", "stage 1", "stage 2", "candidate", "seed", "_"):
+        assert internal not in line.lower().replace("goal_tolerance", ""), line
+
+
+def test_every_status_has_a_user_reason():
+    from chddp_opt.result import SolveStatus
+    for status in SolveStatus:
+        if status is not SolveStatus.SOLVED:
+            class R:  # the fields the reason reads
+                goal_error = np.array([0.5, 0.2])
+            R.status = status
+            text = cli._no_solution_reason(R)
+            assert len(text) > 15 and "_" not in text.replace("goal_tolerance", ""), (status, text)
+
+
+def test_warnings_are_one_line_each(monkeypatch, capsys):
+    def noisy(problem):
+        warnings.warn("first line\n  second line\n  third line", RuntimeWarning)
+        warnings.warn("chddp_opt: no C compiler found; using CasADi's virtual machine (slower)", UserWarning)
+        for _ in range(5):
+            warnings.warn("the same warning in a loop", DeprecationWarning)
+        return chddp_opt.pipeline.solve(problem, chddp_opt.pipeline.SolveOptions())
+    import chddp_opt.pipeline  # noqa: F401
+    _spy_solve(monkeypatch, noisy)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always")
+        rc, _, err = _cli(["solve", MAZE, "--quiet"], capsys)
+    assert rc == 0
+    lines = err.strip().splitlines()
+    assert all(line.startswith("chddp: warning: ") for line in lines), lines
+    assert "chddp: warning: RuntimeWarning: first line second line third line" in lines
+    assert sum("same warning in a loop" in line for line in lines) == 1
+    assert "chddp: warning: no C compiler found; using CasADi's virtual machine (slower)" in lines
+
+
+def test_closed_stdout_is_quiet(monkeypatch, capsys):
+    class Closed:
+        def write(self, text):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def flush(self):
+            raise BrokenPipeError(32, "Broken pipe")
+
+        def fileno(self):
+            raise ValueError("no descriptor")
+    monkeypatch.setattr(sys, "stdout", Closed())
+    rc = main(["solve", str(MAZE)])
+    assert rc == 0
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_subprocess_stderr_lines_are_chddp_messages(subprocess_run):
+    proc, _ = subprocess_run
+    for line in proc.stderr.strip().splitlines():
+        assert line.startswith("chddp: "), f"stderr line not from chddp: {line!r}"
