@@ -8,6 +8,14 @@ rows of clamped controls are zero and the simplex part lies in the null space of
 
 Dynamics are treated to first order (iLQG / Gauss-Newton, as in Tassa's iLQG and Crocoddyl's
 BoxFDDP); cost Hessians are exact.
+
+Speed (``chddp bench speed``): per iteration the Python loop makes one call of the backward
+kernel, which also evaluates each knot's derivatives (the model's compiled C function, called
+from numba: :mod:`chddp_opt.models`) just before using it, and one rollout call per line-search
+trial. The kernels get the state and control sizes as compile-time constants (``_dims``). The
+policy's gains and the named cost terms of a result are computed when first read. Two stopping
+rules (:class:`DDPOptions` ``stop``): Tassa's relative cost change, and Crocoddyl's expected
+improvement.
 """
 
 from __future__ import annotations
@@ -17,11 +25,12 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import cached_property
 
 import numba as nb
 import numpy as np
 
-from .models import OCP
+from .models import OCP, OCPData, knot_diff, terminal_diff
 
 # ----------------------------------------------------------------------------------------------
 # numba kernels
@@ -61,8 +70,17 @@ def _chol_solve(L, b, nf):
         b[i] = s / L[i, i]
 
 
+def _dims(n: int, m: int) -> tuple[tuple, tuple]:
+    """Sizes passed to the kernels as the lengths of tuples: a tuple's length is part of its
+    numba type, so n and m are compile-time constants inside the kernels (loops of 2-10 trips
+    unroll and the small matrices stay in registers: the backward pass runs about 4x faster
+    than with run-time sizes). Each (n, m) is compiled once per machine and kept in numba's
+    on-disk cache (see :func:`warm_up`)."""
+    return (0,) * n, (0,) * m
+
+
 @nb.njit(cache=True)
-def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
+def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_iter, nshape, mshape):
     """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
 
     Primal active set from d = 0 (feasible: the nominal control satisfies the bounds).
@@ -70,18 +88,17 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
     is not positive definite on the free set, or QP_MAX_ITER if the active set did not settle
     within max_iter changes (the caller raises the regularisation in both cases).
     """
-    m = H.shape[0]
-    n = Qux.shape[1]
-    state = np.zeros(m, np.int64)  # 0 free, -1 at lower, +1 at upper, 2 fixed (lo == hi)
+    n, m = len(nshape), len(mshape)  # compile-time constants (see _dims)
+    # state: 0 free, -1 at lower, +1 at upper, 2 fixed (lo == hi); idx: free indices
     for i in range(m):
         d[i] = 0.0
+        state[i] = 0
         if hi[i] - lo[i] <= 1e-12:
             state[i] = 2
         elif lo[i] >= -1e-12:
             state[i] = -1
         elif hi[i] <= 1e-12:
             state[i] = 1
-    idx = np.empty(m, np.int64)
     nu = 0.0
     settled = False
     eq_present = False
@@ -224,18 +241,59 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter):
 
 
 @nb.njit(cache=True)
-def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
-    """Riccati sweep. D: (T, S) knot derivatives, DT: terminal (1 + n + n*n,).
+def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, tmp, no_eq, nshape, mshape) -> bool:
+    """The knot QP's answer when it is the unconstrained Newton step (most knots): no equality,
+    no bound active at d = 0 and the Newton point inside the bounds. Same arithmetic as _qp_ws
+    on that path (its first working set is then all-free and it stops at the Newton point), so
+    the iterates do not depend on which one ran. False when it does not apply (or H is not
+    positive definite): the caller runs _qp_ws."""
+    n, m = len(nshape), len(mshape)  # compile-time constants (see _dims)
+    if not no_eq:
+        return False
+    for i in range(m):
+        if hi[i] - lo[i] <= 1e-12 or lo[i] >= -1e-12 or hi[i] <= 1e-12:
+            return False
+    if not _cholesky(H, L, m):
+        return False
+    for i in range(m):
+        y[i] = -g[i]
+    _chol_solve(L, y, m)
+    for i in range(m):
+        if y[i] < lo[i] or y[i] > hi[i]:
+            return False
+    for i in range(m):
+        d[i] = y[i]
+        free[i] = True
+    for c in range(n):
+        for r in range(m):
+            tmp[r] = -Qux[r, c]
+        _chol_solve(L, tmp, m)
+        for r in range(m):
+            K[r, c] = tmp[r]
+    return True
 
-    dlo, dhi: (T, m) bounds on the step, lower - w_bar and upper - w_bar. Writes k (T, m),
-    K (T, m, n), free (T, m). Returns (code, dV1, dV2): code QP_OK or the failing knot QP's code;
-    expected cost change alpha dV1 + alpha^2 dV2.
+
+@nb.njit(cache=True)
+def _backward(ctx, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, lower, upper, a,
+              k, K, free, qp_iter, nshape, mshape):
+    """Riccati sweep about (xs (T+1, n), ws (T, m)), fused with the derivatives.
+
+    With ``recompute`` and a native model (ctx[0] != 0, see :class:`~chddp_opt.models.OCPData`)
+    each knot's derivatives D[t] (row layout of :mod:`chddp_opt.models`) are evaluated just
+    before the knot is used (they stay in D for a retry with a larger mu); otherwise D (T, S)
+    and DT (1 + n + n*n,) must hold them already. Step bounds are lower - ws, upper - ws.
+    Writes k (T, m), K (T, m, n), free (T, m). Returns (code, dV1, dV2, step_norm): code QP_OK or
+    the failing knot QP's code; expected cost change alpha dV1 + alpha^2 dV2;
+    step_norm = mean_t max_i |k_ti| / (|w_ti| + 1).
     """
+    n, m = len(nshape), len(mshape)  # compile-time constants (see _dims)
     T = D.shape[0]
+    native = recompute and ctx[0] != 0
+    if native:
+        terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
     o_fx = n
     o_fw = o_fx + n * n
-    o_l = o_fw + n * m
-    o_lx = o_l + 1
+    o_lx = o_fw + n * m + 1
     o_lw = o_lx + n
     o_lxx = o_lw + m
     o_lwx = o_lxx + n * n
@@ -260,8 +318,19 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
     z = np.empty(m)
     tmp = np.empty(m)
     d = np.empty(m)
-    dV1, dV2 = 0.0, 0.0
+    lo = np.empty(m)
+    hi = np.empty(m)
+    qd = np.empty(m)  # Quu d
+    state = np.empty(m, np.int64)
+    idx = np.empty(m, np.int64)
+    no_eq = True
+    for i in range(m):
+        if a[i] != 0.0:
+            no_eq = False
+    dV1, dV2, step_sum = 0.0, 0.0, 0.0
     for t in range(T - 1, -1, -1):
+        if native:
+            knot_diff(ctx, iw, w, argv, resv, xs, ws, params, D, t)
         row = D[t]
         for i in range(n):
             for j in range(n):
@@ -279,11 +348,12 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
             for q in range(n):
                 s += row[o_fx + q * n + i] * Vx[q]
             Qx[i] = s
-            for j in range(n):
+            for j in range(i, n):  # symmetric
                 s = row[o_lxx + i * n + j]
                 for q in range(n):
                     s += row[o_fx + q * n + i] * VF[q, j]
                 Qxx[i, j] = s
+                Qxx[j, i] = s
         for i in range(m):
             s = row[o_lw + i]
             for q in range(n):
@@ -303,26 +373,38 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
             for j in range(m):
                 Huu[i, j] = 0.5 * (Quu[i, j] + Quu[j, i])
             Huu[i, i] += mu
-        code = _qp(Huu, Qu, dlo[t], dhi[t], a, Qux, d, K[t], free[t], L, HF, y, z, tmp, qp_iter)
-        if code != QP_OK:
-            return code, 0.0, 0.0
+            lo[i] = lower[t, i] - ws[t, i]
+            hi[i] = upper[t, i] - ws[t, i]
         Kt = K[t]
+        if _interior_newton(Huu, Qu, lo, hi, Qux, d, Kt, free[t], L, y, tmp, no_eq, nshape, mshape):
+            code = QP_OK
+        else:
+            code = _qp_ws(Huu, Qu, lo, hi, a, Qux, d, Kt, free[t], L, HF, y, z, tmp, state, idx, qp_iter,
+                         nshape, mshape)
+        if code != QP_OK:
+            if native:  # a retry with a larger mu reuses D: fill the knots not reached
+                for tt in range(t):
+                    knot_diff(ctx, iw, w, argv, resv, xs, ws, params, D, tt)
+            return code, 0.0, 0.0, 0.0
+        big = 0.0
         for i in range(m):
             k[t, i] = d[i]
+            r = abs(d[i]) / (abs(ws[t, i]) + 1.0)
+            if r > big:
+                big = r
+        step_sum += big
         # expected improvement and value function (Tassa's formulas, with unregularised Quu)
         for i in range(m):
-            dV1 += d[i] * Qu[i]
             s = 0.0
             for j in range(m):
                 s += Quu[i, j] * d[j]
+            qd[i] = s
+            dV1 += d[i] * Qu[i]
             dV2 += 0.5 * d[i] * s
         for i in range(n):
             s = Qx[i]
             for r in range(m):
-                qk = 0.0
-                for c in range(m):
-                    qk += Quu[r, c] * d[c]
-                s += Kt[r, i] * (qk + Qu[r]) + Qux[r, i] * d[r]
+                s += Kt[r, i] * (qd[r] + Qu[r]) + Qux[r, i] * d[r]
             Vx[i] = s
         for i in range(n):
             for j in range(i, n):
@@ -334,7 +416,16 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
                     s += Kt[r, i] * (qk + Qux[r, j]) + Qux[r, i] * Kt[r, j]
                 Vxx[i, j] = s
                 Vxx[j, i] = s
-    return QP_OK, dV1, dV2
+    return QP_OK, dV1, dV2, step_sum / T if T else 0.0
+
+
+def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter) -> int:
+    """The knot QP for H (m, m), Qux (m, n), with its own integer work arrays."""
+    m, n = Qux.shape
+    return _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, np.zeros(m, np.int64),
+                  np.empty(m, np.int64), max_iter, *_dims(n, m))
+
+
 
 
 # ----------------------------------------------------------------------------------------------
@@ -342,7 +433,7 @@ def _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, qp_iter):
 
 
 class Status(enum.Enum):
-    CONVERGED = "converged"  # relative cost change or step below tolerance
+    CONVERGED = "converged"  # the stopping rule (DDPOptions.stop) held
     MAX_ITERATIONS = "max_iterations"
     REGULARISATION_LIMIT = "regularisation_limit"  # no convex knot QP even with mu_max
     NO_PROGRESS = "no_progress"  # line search failed at every regularisation
@@ -359,6 +450,9 @@ REASONS = {
     Status.NO_PROGRESS: "no line-search step was accepted up to mu_max",
 }
 
+#: stopping rules of :class:`DDPOptions`
+STOP_RULES = ("relative", "expected")
+
 
 @dataclass(frozen=True)
 class DDPOptions:
@@ -366,8 +460,18 @@ class DDPOptions:
 
     Attributes:
         max_iter: outer iterations, >= 1.
-        tol_cost: stop when the relative cost decrease is below this (1e-7).
-        tol_step: stop when mean_t max_i |k_ti| / (|w_ti| + 1) is below this (1e-4).
+        stop: the stopping rule.
+            ``"relative"`` (Tassa's iLQG): stop when an accepted step decreases the cost by less
+            than ``tol_cost`` relative, or before the line search when the step norm
+            mean_t max_i |k_ti| / (|w_ti| + 1) is below ``tol_step`` (and the model predicts no
+            decrease).
+            ``"expected"`` (Crocoddyl's DDP / BoxFDDP, ``stop_ = |d[0] + 0.5 d[1]|``): after the
+            line search of an iteration, stop when that iteration's expected improvement of the
+            full step, -(dV1 + dV2) from its backward pass, is below ``tol_expected`` (an absolute
+            cost, as in Crocoddyl), whether or not a step was accepted. It does not wait for a
+            step whose actual decrease is tiny, so it typically saves the last 2-6 iterations.
+        tol_cost, tol_step: thresholds of the "relative" rule (1e-7, 1e-4).
+        tol_expected: threshold of the "expected" rule (5e-5: BoxFDDP's ``th_stop``).
         alphas: line-search step sizes, tried in order.
         mu_init, mu_factor, mu_min, mu_max: regularisation ``Quu + mu I`` and its schedule.
         armijo: accept a step when actual / expected decrease exceeds this.
@@ -376,8 +480,10 @@ class DDPOptions:
     """
 
     max_iter: int = 200
+    stop: str = "relative"
     tol_cost: float = 1e-7
     tol_step: float = 1e-4
+    tol_expected: float = 5e-5
     alphas: tuple[float, ...] = tuple(10.0 ** np.linspace(0, -3, 11))
     mu_init: float = 1.0
     mu_factor: float = 1.6
@@ -390,6 +496,10 @@ class DDPOptions:
     def __post_init__(self):
         if self.max_iter < 1:
             raise ValueError(f"max_iter: must be >= 1, got {self.max_iter}")
+        if self.stop not in STOP_RULES:
+            raise ValueError(f"stop: must be one of {', '.join(STOP_RULES)}, got {self.stop!r}")
+        if not self.tol_expected > 0:
+            raise ValueError(f"tol_expected: must be > 0, got {self.tol_expected}")
         if not (0 < self.mu_min <= self.mu_max and self.mu_factor > 1):
             raise ValueError("mu_min, mu_max, mu_factor: need 0 < mu_min <= mu_max and mu_factor > 1")
         if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
@@ -398,6 +508,10 @@ class DDPOptions:
 
 @dataclass(frozen=True)
 class IterationInfo:
+    """One DDP iteration: cost after it, accepted step alpha (0 if none), mu after it, the
+    backward pass's step norm and the expected decrease of the accepted step
+    (-(alpha dV1 + alpha^2 dV2); 0 if none)."""
+
     iteration: int
     cost: float
     alpha: float
@@ -407,7 +521,7 @@ class IterationInfo:
     accepted: bool
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class DDPResult:
     """Outcome of one DDP solve.
 
@@ -415,24 +529,47 @@ class DDPResult:
         status, reason: why it stopped (reason is "" when converged).
         xs: (T+1, n) states; ws: (T, m) controls.
         k: (T, m) feedforward; K: (T, m, n) gains (zero on clamped directions); free: (T, m) bool,
-            controls not at a bound. All three are computed by a backward pass about the returned
-            (xs, ws); they are None when that pass failed (no gains are ever mixed from two
+            controls not at a bound. All three come from one backward pass about the returned
+            (xs, ws), made on first access (a solve whose gains are never read does not pay for
+            that pass); they are None when that pass failed (no gains are ever mixed from two
             trajectories).
-        cost: total cost; cost_terms: per named term; iterations; history (per iteration).
+        cost: total cost; cost_terms: per named term (also computed on first access);
+        iterations: outer iterations (backward passes, not counting mu retries); history.
     """
 
     status: Status
     xs: np.ndarray
     ws: np.ndarray
-    k: np.ndarray | None
-    K: np.ndarray | None
-    free: np.ndarray | None
     cost: float
-    cost_terms: dict
     iterations: int
     seconds: float
     reason: str = ""
     history: tuple[IterationInfo, ...] = field(repr=False, default=())
+    _gains_fn: Callable | None = field(repr=False, default=None)
+    _terms_fn: Callable | None = field(repr=False, default=None)
+
+    @cached_property
+    def _gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+        return self._gains_fn() if self._gains_fn is not None else None
+
+    @property
+    def k(self) -> np.ndarray | None:
+        g = self._gains
+        return None if g is None else g[0]
+
+    @property
+    def K(self) -> np.ndarray | None:
+        g = self._gains
+        return None if g is None else g[1]
+
+    @property
+    def free(self) -> np.ndarray | None:
+        g = self._gains
+        return None if g is None else g[2]
+
+    @cached_property
+    def cost_terms(self) -> dict:
+        return self._terms_fn() if self._terms_fn is not None else {}
 
     def policy(self, t: int, x: np.ndarray) -> np.ndarray:
         """Feedback control at knot t: w_t + K_t (x - x_t), clamped by the caller's bounds."""
@@ -465,6 +602,16 @@ class HistoryCallback:
         self.history.append(info)
 
 
+def _backward_pass(data: OCPData, xs: np.ndarray, ws: np.ndarray, recompute: bool, mu: float,
+                   a: np.ndarray, k: np.ndarray, K: np.ndarray, free: np.ndarray, qp_iter: int):
+    """One backward pass about (xs, ws) (derivatives too when ``recompute``); see _backward."""
+    if recompute and not data.native:
+        data.derivatives(xs, ws)
+    return _backward(data.ctx, data.iw, data.w, data.argv, data.resv, xs, ws, data.params,
+                     data.terminal_params, data.D, data.DT, recompute, mu, data.lower, data.upper, a,
+                     k, K, free, qp_iter, *_dims(data.ocp.model.n, data.ocp.model.m))
+
+
 def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
               accept: Callable[[np.ndarray, np.ndarray], bool] | None = None) -> DDPResult:
     """Minimise the OCP's cost from the initial controls ws_init (T, m).
@@ -481,20 +628,21 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
     a = np.zeros(m)
     if model.simplex is not None:
         a[model.simplex[0]:model.simplex[1]] = 1.0
-    lower, upper = ocp.lower, ocp.upper
-    xs, ws, cost = data.simulate(np.clip(np.asarray(ws_init, float), lower, upper))
+    xs, ws, cost = data.simulate(np.clip(np.asarray(ws_init, float), data.lower, data.upper))
     k = np.zeros((T, m))
     K = np.zeros((T, m, n))
     free = np.zeros((T, m), np.bool_)
     mu, dmu = options.mu_init, 1.0
+    expected_rule = options.stop == "expected"
     history: list[IterationInfo] = []
     status = Status.MAX_ITERATIONS
     it = 0
     for it in range(1, options.max_iter + 1):
-        D, DT = data.derivatives(xs, ws)
-        dlo, dhi = lower - ws, upper - ws
+        recompute = True
         while True:  # backward pass, raising mu until every knot QP is convex and settles
-            code, dV1, dV2 = _backward(D, DT, n, m, mu, dlo, dhi, a, k, K, free, options.qp_iter)
+            code, dV1, dV2, step_norm = _backward_pass(data, xs, ws, recompute, mu, a, k, K, free,
+                                                        options.qp_iter)
+            recompute = False
             if code == QP_OK:
                 break
             dmu = max(dmu * options.mu_factor, options.mu_factor)
@@ -504,8 +652,8 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
         if code != QP_OK:
             status = Status.REGULARISATION_LIMIT
             break
-        step_norm = float(np.mean(np.max(np.abs(k) / (np.abs(ws) + 1.0), axis=1))) if m else 0.0
-        if step_norm < options.tol_step and dV1 > -1e-12 * max(1.0, abs(cost)):
+        if (not expected_rule and step_norm < options.tol_step
+                and dV1 > -1e-12 * max(1.0, abs(cost))):
             status = Status.CONVERGED
             _notify(options, history, IterationInfo(it, cost, 0.0, mu, step_norm, 0.0, False))
             break
@@ -526,33 +674,43 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
             dmu = min(dmu / options.mu_factor, 1.0 / options.mu_factor)
             mu = mu * dmu if mu * dmu > options.mu_min else 0.0
             _notify(options, history, IterationInfo(it, cost, alpha, mu, step_norm, expected, True))
-            if improvement < options.tol_cost * max(abs(prev), 1e-12):
+            if not expected_rule and improvement < options.tol_cost * max(abs(prev), 1e-12):
                 status = Status.CONVERGED
                 break
         else:
             dmu = max(dmu * options.mu_factor, options.mu_factor)
             mu = max(mu * dmu, options.mu_min)
             _notify(options, history, IterationInfo(it, cost, 0.0, mu, step_norm, 0.0, False))
-            if mu > options.mu_max:
-                status = Status.NO_PROGRESS
-                break
-    # the policy's gains: the least-regularised backward pass about the returned trajectory
-    gains = final_gains(data, xs, ws, a, options.mu_min, options)
-    kk, KK, ff = gains if gains is not None else (None, None, None)
-    return DDPResult(status=status, xs=xs, ws=ws, k=kk, K=KK, free=ff, cost=cost,
-                     cost_terms=ocp.cost_terms(xs, ws), iterations=it, seconds=time.perf_counter() - t0,
-                     reason=REASONS[status], history=tuple(history))
+        if expected_rule and -(dV1 + dV2) < options.tol_expected:
+            status = Status.CONVERGED
+            break
+        if not accepted and mu > options.mu_max:
+            status = Status.NO_PROGRESS
+            break
+    # the policy's gains: the least-regularised backward pass about the returned trajectory,
+    # made when first read (DDPResult.K)
+    mu_min = options.mu_min
+    return DDPResult(status=status, xs=xs, ws=ws, cost=cost, iterations=it,
+                     seconds=time.perf_counter() - t0, reason=REASONS[status], history=tuple(history),
+                     _gains_fn=lambda: final_gains(data, xs, ws, a, mu_min, options),
+                     _terms_fn=lambda: ocp.cost_terms(xs, ws))
 
 
-def final_gains(data, xs: np.ndarray, ws: np.ndarray, a: np.ndarray, mu: float, options: DDPOptions):
+def final_gains(data: OCPData, xs: np.ndarray, ws: np.ndarray, a: np.ndarray, mu: float,
+                options: DDPOptions):
     """(k, K, free) from a backward pass about exactly (xs, ws), raising mu until it succeeds;
-    None if it never does. Fresh arrays, so a failed pass leaves nothing half-written behind."""
+    None if it never does. Fresh arrays, so a failed pass leaves nothing half-written behind.
+
+    ``data`` may be the solve's own: its derivative buffers are overwritten here.
+    """
     ocp = data.ocp
     T, n, m = ocp.T, ocp.model.n, ocp.model.m
-    D, DT = data.derivatives(xs, ws)
+    xs, ws = np.array(xs, float, order="C"), np.array(ws, float, order="C")  # writable: one signature
+    recompute = True
     while mu <= options.mu_max:
         k, K, free = np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_)
-        code, _, _ = _backward(D, DT, n, m, mu, ocp.lower - ws, ocp.upper - ws, a, k, K, free, options.qp_iter)
+        code, _, _, _ = _backward_pass(data, xs, ws, recompute, mu, a, k, K, free, options.qp_iter)
+        recompute = False
         if code == QP_OK:
             return k, K, free
         mu = max(mu * options.mu_factor, options.mu_min)

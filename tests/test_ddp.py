@@ -225,3 +225,120 @@ def test_control_cost_is_continuous_in_the_bounds():
     assert abs(values[0] - values[1]) < 1e-5 and abs(values[0] - values[2]) < 1e-5
     assert values[3] == pytest.approx(0.49)  # symmetric box: |u / 1|^2
     assert values[4] == pytest.approx((0.4 / 0.7) ** 2)  # least-effort point 0.3, scale 0.7
+
+
+# ---------------------------------------------------------------------------------------------
+# native knot calls, stopping rules
+
+
+def _solve_both_paths(monkeypatch, solve):
+    """solve() once with the compiled functions called knot by knot from numba and once through
+    CasADi's mapped functions (models.FORCE_CASADI_MAPS)."""
+    from chddp_opt import models
+
+    native = solve()
+    monkeypatch.setattr(models, "FORCE_CASADI_MAPS", True)
+    mapped = solve()
+    return native, mapped
+
+
+def test_native_calls_are_used_and_match_casadi_maps():
+    """Derivatives and rollouts through the C entry points equal CasADi's own mapped evaluation."""
+    import os
+
+    from chddp_opt import models
+
+    if os.environ.get("CHDDP_NO_COMPILE"):
+        pytest.skip("no compiled code in this run")
+    _, ocp = unicycle_ocp(40, bound=0.4)
+    data = ocp.create_data()
+    assert data.native, "compiled models must be evaluated natively (the speed depends on it)"
+    rng = np.random.default_rng(3)
+    xs, ws = rng.normal(size=(41, 3)), rng.uniform(-0.4, 0.4, (40, 2))
+    k, K = rng.normal(size=(40, 2)), rng.normal(size=(40, 2, 3))
+    D, DT = (a.copy() for a in data.derivatives(xs, ws))
+    roll = data.rollout(xs, ws, k, K, 0.3)
+    models.FORCE_CASADI_MAPS = True
+    try:
+        ref = ocp.create_data()
+    finally:
+        models.FORCE_CASADI_MAPS = False
+    assert not ref.native
+    D_ref, DT_ref = ref.derivatives(xs, ws)
+    np.testing.assert_allclose(D, D_ref, rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(DT, DT_ref, rtol=1e-14, atol=1e-14)
+    roll_ref = ref.rollout(xs, ws, k, K, 0.3)
+    np.testing.assert_allclose(roll[0], roll_ref[0], rtol=1e-14, atol=1e-14)
+    np.testing.assert_allclose(roll[1], roll_ref[1], rtol=1e-14, atol=1e-14)
+    assert roll[2] == pytest.approx(roll_ref[2], rel=1e-13)
+
+
+def test_stage1_iterates_do_not_depend_on_the_evaluation_path(monkeypatch):
+    """Stage 1 (simplex QP, mu retries after non-convex knots) takes the same iterates whether the
+    derivatives come from the fused native backward pass or from CasADi's maps."""
+    from chddp_opt.stage1 import reference_states, solve_stage1
+
+    s = make_system("box_pushing")
+    x0, goal, tol = np.zeros(3), np.array([-2.0, 0.0, np.pi / 2]), np.array([0.1, 0.1, 0.2])
+    ref = reference_states(s, np.array([x0[:2], goal[:2]]), x0, goal, 120)
+    a, b = _solve_both_paths(monkeypatch, lambda: solve_stage1(s, x0, goal, tol, ref))
+    assert a.iterations == b.iterations
+    np.testing.assert_allclose(a.us, b.us, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(a.p, b.p, rtol=0, atol=1e-12)
+
+
+def test_stop_rule_is_validated():
+    with pytest.raises(ValueError, match="stop"):
+        DDPOptions(stop="gradient")
+    with pytest.raises(ValueError, match="tol_expected"):
+        DDPOptions(stop="expected", tol_expected=0.0)
+
+
+@pytest.mark.parametrize("T", [100, 200])
+def test_expected_improvement_rule_reaches_crocoddyls_cost_in_fewer_iterations(T):
+    """At BoxFDDP's threshold (5e-5) our cost agrees with Crocoddyl's BoxFDDP at the same threshold
+    to 1e-6 relative, in fewer iterations than the relative rule; at 1e-9 it is Crocoddyl's
+    converged value (SPEC 8)."""
+    crocoddyl = pytest.importorskip("crocoddyl")
+    _, ocp = unicycle_ocp(T)
+    model = crocoddyl.ActionModelUnicycle()
+    model.costWeights = np.array([1.0, 1.0])
+    problem = crocoddyl.ShootingProblem(np.array([-1.0, -1.0, 1.0]), [model] * T, model)
+    problem.nthreads = 1
+    croc = crocoddyl.SolverBoxFDDP(problem)
+    croc.solve([], [], 100)
+    fast = solve_ddp(ocp, np.zeros((T, 2)), DDPOptions(stop="expected", mu_init=1e-9))
+    slow = solve_ddp(ocp, np.zeros((T, 2)), DDPOptions(stop="relative", mu_init=1e-9))
+    assert fast.status is Status.CONVERGED and slow.status is Status.CONVERGED
+    assert fast.cost == pytest.approx(croc.cost, rel=1e-6)
+    assert fast.iterations < slow.iterations
+    tight = solve_ddp(ocp, np.zeros((T, 2)), DDPOptions(stop="expected", tol_expected=1e-9, mu_init=1e-9))
+    assert tight.cost == pytest.approx({100: 17.238749, 200: 17.507575}[T], abs=1e-6)
+    # it stopped after a full step predicted to gain less than the threshold
+    last = tight.history[-1]
+    assert last.accepted and last.alpha == 1.0 and last.expected < 1e-9
+
+
+def test_expected_rule_stops_at_an_optimum_even_when_no_step_is_accepted():
+    """Started at the optimum the model predicts no decrease: the expected rule converges after one
+    iteration whether or not rounding lets the line search accept a step."""
+    _, ocp = unicycle_ocp(60)
+    opt = solve_ddp(ocp, np.zeros((60, 2)), TIGHT)
+    again = solve_ddp(ocp, opt.ws, DDPOptions(stop="expected", tol_expected=1e-9))
+    assert again.status is Status.CONVERGED and again.iterations == 1
+    assert again.cost <= opt.cost + 1e-12
+
+
+def test_gains_are_made_on_first_access_about_the_returned_trajectory():
+    """DDPResult.K is computed lazily (a solve whose gains are never read does not pay for them),
+    and equals a fresh backward pass about the returned (xs, ws)."""
+    from chddp_opt.ddp import final_gains
+
+    _, ocp = unicycle_ocp(50, bound=0.4)
+    res = solve_ddp(ocp, np.zeros((50, 2)), DDPOptions(stop="expected"))
+    assert "_gains" not in res.__dict__  # not made yet
+    k, K, free = final_gains(ocp.create_data(), res.xs, res.ws, np.zeros(2), DDPOptions().mu_min, DDPOptions())
+    np.testing.assert_array_equal(res.K, K)
+    np.testing.assert_array_equal(res.k, k)
+    np.testing.assert_array_equal(res.free, free)
+    assert res.cost_terms["terminal"] > 0 and sum(res.cost_terms.values()) == pytest.approx(res.cost, rel=1e-12)
