@@ -25,7 +25,8 @@ from shapely import Polygon
 from .environment import Environment, buffer_outer
 from .paths import polyline_length
 
-__all__ = ["SeedPath", "homotopy_paths", "rrt_path", "winding_angles", "path_is_free", "seed_from_points"]
+__all__ = ["SeedPath", "homotopy_paths", "visibility_graph", "rrt_path", "winding_angles", "path_is_free",
+           "seed_from_points"]
 
 _SIG_DECIMALS = 3
 
@@ -88,16 +89,124 @@ def seed_from_points(env: Environment, points: np.ndarray, inflation: float, sou
     return SeedPath(pts, polyline_length(pts), sig, source)
 
 
+def _ring_nodes(env: Environment, radius: float) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Candidate way-points: the vertices of each obstacle's outer buffer of ``radius`` that are
+    convex corners of the obstacle (a locally shortest path bends only there).
+
+    Returns xy (V, 2) and, per vertex, its ring neighbours prev (V, 2), next (V, 2), and the ring
+    id (V,) (obstacle rings in order).
+    """
+    xy, prv, nxt, ring_id = [], [], [], []
+    rid = 0
+    for o in env.obstacles:
+        bigger = buffer_outer(o, radius, quad_segs=4)
+        polys = [bigger] if isinstance(bigger, Polygon) else list(bigger.geoms)
+        for poly in polys:
+            for hole, ring in [(False, poly.exterior)] + [(True, r) for r in poly.interiors]:
+                c = np.asarray(ring.coords)[:-1]
+                if len(c) < 3:
+                    continue
+                p, q = np.roll(c, 1, axis=0), np.roll(c, -1, axis=0)
+                turn = (c[:, 0] - p[:, 0]) * (q[:, 1] - c[:, 1]) - (c[:, 1] - p[:, 1]) * (q[:, 0] - c[:, 0])
+                x, y = c[:, 0], c[:, 1]
+                orient = np.sign(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))  # +1: ccw
+                # the obstacle is left of a ccw exterior ring and outside a hole: convex corners
+                # turn with the ring's orientation on the exterior, against it on a hole
+                convex = orient * turn > 0 if not hole else orient * turn < 0
+                xy.append(c[convex])
+                prv.append(p[convex])
+                nxt.append(q[convex])
+                ring_id.append(np.full(int(convex.sum()), rid))
+                rid += 1
+    if not xy:
+        z = np.zeros((0, 2))
+        return z, z, z, np.zeros(0, int)
+    return np.vstack(xy), np.vstack(prv), np.vstack(nxt), np.concatenate(ring_id)
+
+
+def _bitangent_pairs(nodes: np.ndarray, prv: np.ndarray, nxt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pairs (i < j) of nodes (V, 2) whose segment is tangent at both ends.
+
+    Nodes 0 and 1 (start, goal) have no condition; node k >= 2 is a convex obstacle corner with
+    ring neighbours prv[k - 2], nxt[k - 2]. A line through the corner leaves both neighbours on
+    one side iff its direction lies between the directions of e1 = corner - prev and
+    e2 = next - corner (the corner's turn), or opposite: with a the angle of the cone's first
+    edge (e1 for a left turn, e2 for a right one) and t the turn angle (< pi at a convex corner),
+    iff (theta - a) mod pi <= t. The direction from j to i is theta + pi,
+    which has the same residue mod pi, so one angle per pair serves both ends. Evaluated for all
+    pairs at once by broadcasting (about 10 V x V array operations).
+    """
+    V = len(nodes)
+    a = np.zeros(V)
+    t = np.full(V, np.pi)  # start and goal: every direction
+    e1, e2 = nodes[2:] - prv, nxt - nodes[2:]
+    turn = np.arctan2(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0], np.sum(e1 * e2, axis=1))  # signed
+    a[2:] = np.arctan2(e1[:, 1], e1[:, 0]) + np.minimum(turn, 0.0)  # the cone's first edge
+    t[2:] = np.abs(turn)
+    tol = 1e-9  # radians: collinear neighbours count as tangent
+    x, y = nodes[:, 0], nodes[:, 1]
+    theta = np.arctan2(y[None, :] - y[:, None], x[None, :] - x[:, None])  # direction i -> j
+    ok = np.mod(theta - a[:, None] + tol, np.pi) <= t[:, None] + 2 * tol
+    ok &= np.mod(theta - a[None, :] + tol, np.pi) <= t[None, :] + 2 * tol
+    ii, jj = np.nonzero(np.triu(ok, 1))
+    return ii, jj
+
+
+def visibility_graph(env: Environment, start_xy, goal_xy, inflation: float, bitangent: bool = True
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Visibility graph for shortest paths around the obstacles inflated by ``inflation``.
+
+    Nodes: 0 = start, 1 = goal, then the convex corners of each obstacle's outer buffer by
+    slightly more than ``inflation`` (4 segments per quarter circle; edges along that buffer
+    clear the inflated obstacle) that lie in free space. Edges: pairs of mutually visible nodes
+    whose segment misses every inflated obstacle. With ``bitangent`` only the edges a locally
+    shortest path can use are kept (the reduced visibility graph): at each obstacle corner the
+    segment is tangent to the buffer (does not cut into it), which is tested first, cheaply and
+    vectorised, so the exact intersection test runs on a few thousand segments instead of all
+    V (V - 1) / 2 (500,000 at 50 obstacles). Every homotopy class's shortest path is taut, so it
+    bends only at corners it wraps with tangent segments: the reduced graph keeps it.
+
+    Returns nodes (V, 2), edges (E, 2) int (i < j), lengths (E,).
+    """
+    s = np.asarray(start_xy, float).reshape(2)
+    g = np.asarray(goal_xy, float).reshape(2)
+    (x0, y0), (x1, y1) = env.workspace
+    diag = math.hypot(x1 - x0, y1 - y0)
+    r_nodes = inflation * 1.01 + 1e-5 * diag
+    xy, prv, nxt, _ = _ring_nodes(env, r_nodes)
+    obs = env.obstacle_union(inflation)
+    ws = env.shrunk_workspace(inflation)
+    if len(xy):
+        pts = shapely.points(xy)
+        ok = shapely.covers(ws, pts)
+        if not obs.is_empty:
+            ok &= ~shapely.intersects(obs, pts)
+        xy, prv, nxt = xy[ok], prv[ok], nxt[ok]
+    nodes = np.vstack([s[None], g[None], xy])
+    n = len(nodes)
+    ii, jj = _bitangent_pairs(nodes, prv, nxt) if bitangent else np.triu_indices(n, 1)
+    # the box is convex, so end points in it suffice; the obstacles: one spatial query
+    segs = shapely.linestrings(np.stack([nodes[ii], nodes[jj]], axis=1))
+    blocked = np.zeros(len(ii), dtype=bool)
+    comps = env.inflated_obstacles(inflation)
+    if comps and len(ii):
+        tree = shapely.STRtree(comps)
+        hit = tree.query(segs, predicate="intersects")
+        blocked[hit[0]] = True
+    ii, jj = ii[~blocked], jj[~blocked]
+    return nodes, np.stack([ii, jj], axis=1), np.linalg.norm(nodes[ii] - nodes[jj], axis=1)
+
+
 def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int = 3,
-                   max_pops: int = 200_000) -> list[SeedPath]:
+                   max_pops: int = 200_000, bitangent: bool = True) -> list[SeedPath]:
     """Up to k shortest paths from start_xy (2,) to goal_xy (2,) in distinct homotopy classes.
 
-    Visibility graph (networkx) over the vertices of the obstacles inflated slightly more than
-    ``inflation`` (so that edges along an inflated boundary clear it), edges between mutually
-    visible nodes; then A* over (vertex, h-signature) states, which reaches the goal once per
-    homotopy class in order of length. Returned shortest first, each collision free against the
-    obstacles inflated by ``inflation``. ``max_pops`` bounds the search (states expanded), so a
-    problem with very many classes still ends. Raises ValueError if start or goal is not free.
+    :func:`visibility_graph` (reduced to bitangent edges unless ``bitangent`` is False: the full
+    graph gives the same paths, slower), then A* over (vertex, h-signature) states, which
+    reaches the goal once per homotopy class in order of length. Returned shortest first, each
+    collision free against the obstacles inflated by ``inflation``. ``max_pops`` bounds the
+    search (states expanded), so a problem with very many classes still ends. Raises ValueError
+    if start or goal is not free.
     """
     s = np.asarray(start_xy, float).reshape(2)
     g = np.asarray(goal_xy, float).reshape(2)
@@ -107,81 +216,64 @@ def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int
     refs = _reference_points(env, inflation)
     if k <= 0:
         return []
-
-    # -- nodes: vertices of a slightly larger inflation (a coarser buffer is enough for nodes)
-    (x0, y0), (x1, y1) = env.workspace
-    diag = math.hypot(x1 - x0, y1 - y0)
-    r_nodes = inflation * 1.01 + 1e-5 * diag
-    cand = []
-    for o in env.obstacles:
-        bigger = buffer_outer(o, r_nodes, quad_segs=4)
-        rings = [bigger.exterior, *bigger.interiors] if isinstance(bigger, Polygon) else \
-            [r for gg in bigger.geoms for r in (gg.exterior, *gg.interiors)]
-        for ring in rings:
-            cand.append(np.asarray(ring.coords)[:-1])
-    cand_xy = np.vstack(cand) if cand else np.zeros((0, 2))
-    obs = env.obstacle_union(inflation)
-    ws = env.shrunk_workspace(inflation)
-    if len(cand_xy):
-        pts = shapely.points(cand_xy)
-        ok = shapely.covers(ws, pts)
-        if not obs.is_empty:
-            ok &= ~shapely.intersects(obs, pts)
-        cand_xy = cand_xy[ok]
-    nodes = np.vstack([s[None], g[None], cand_xy])  # node 0 = start, node 1 = goal
+    nodes, edges, lengths = visibility_graph(env, s, g, inflation, bitangent)
     n = len(nodes)
 
-    # -- edges between mutually visible nodes; the box is convex, so end points in it suffice
-    ii, jj = np.triu_indices(n, 1)
-    segs = shapely.linestrings(np.stack([nodes[ii], nodes[jj]], axis=1))
-    blocked = np.zeros(len(ii), dtype=bool)
-    comps = env.inflated_obstacles(inflation)
-    if comps:
-        tree = shapely.STRtree(comps)
-        hit = tree.query(segs, predicate="intersects")
-        blocked[hit[0]] = True
-    G = nx.Graph()
-    G.add_nodes_from(range(n))
-    w = np.linalg.norm(nodes[ii] - nodes[jj], axis=1)
-    for a, b, ww, bad in zip(ii.tolist(), jj.tolist(), w.tolist(), blocked.tolist()):
-        if not bad:
-            G.add_edge(a, b, weight=ww)
+    # adjacency (CSR over both directions) with each directed edge's winding increment about
+    # every reference point, computed once for all edges
+    src = np.concatenate([edges[:, 0], edges[:, 1]])
+    dst = np.concatenate([edges[:, 1], edges[:, 0]])
+    wgt = np.concatenate([lengths, lengths])
+    dh_fwd = np.zeros((len(edges), len(refs)))
+    if len(refs) and len(edges):
+        p = nodes[edges[:, 0], None, :] - refs[None]
+        q = nodes[edges[:, 1], None, :] - refs[None]
+        dh_fwd = np.arctan2(p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0], np.sum(p * q, axis=-1))
+    dhs = np.concatenate([dh_fwd, -dh_fwd])
+    order = np.argsort(src, kind="stable")
+    src, dst, wgt, dhs = src[order], dst[order], wgt[order], dhs[order]
+    start_of = np.searchsorted(src, np.arange(n + 1))
+    nbrs = [(dst[start_of[v]:start_of[v + 1]].tolist(), wgt[start_of[v]:start_of[v + 1]].tolist(),
+             dhs[start_of[v]:start_of[v + 1]]) for v in range(n)]
 
-    # winding-angle increment of each directed edge about each reference point
-    def dh(a: int, b: int) -> np.ndarray:
-        return winding_angles(nodes[[a, b]], refs)
+    def key_of(h: np.ndarray) -> bytes:  # the signature rounded as _sig_key rounds it
+        return np.round(h, _SIG_DECIMALS).tobytes()
 
     # -- A* over (node, h-signature); heuristic = straight-line distance to the goal (admissible)
-    heur = np.linalg.norm(nodes - g, axis=1)
+    heur = np.linalg.norm(nodes - g, axis=1).tolist()
     counter = itertools.count()
     h0 = np.zeros(len(refs))
     open_heap = [(heur[0], 0.0, next(counter), 0, h0, (0,))]
-    best_cost: dict[tuple, float] = {(0, _sig_key(h0)): 0.0}
+    best_cost: dict[tuple, float] = {(0, key_of(h0)): 0.0}
     closed: set[tuple] = set()
     found: list[SeedPath] = []
-    found_keys: set[tuple] = set()
+    found_keys: set[bytes] = set()
     pops = 0
     while open_heap and len(found) < k and pops < max_pops:
         f, cost, _, v, h, path = heapq.heappop(open_heap)
-        key = (v, _sig_key(h))
+        hk = key_of(h)
+        key = (v, hk)
         if key in closed:
             continue
         closed.add(key)
         pops += 1
         if v == 1:
-            sig = _sig_key(h)
-            if sig not in found_keys:
+            if hk not in found_keys:
                 pts = nodes[list(path)]
                 if path_is_free(env, pts, inflation):
-                    found_keys.add(sig)
-                    found.append(SeedPath(pts.copy(), polyline_length(pts), sig, "visibility"))
+                    found_keys.add(hk)
+                    found.append(SeedPath(pts.copy(), polyline_length(pts), _sig_key(h), "visibility"))
             continue  # paths through the goal are never shorter in another class
-        for u in G.neighbors(v):
+        us, ws_, dh = nbrs[v]
+        if not us:
+            continue
+        hn = h[None, :] + dh  # (deg, M) signatures after each edge
+        for i, u in enumerate(us):
             if u in path:  # simple paths only in the graph; a class that needs loops is long
                 continue
-            hu = h + dh(v, u)
-            ku = (u, _sig_key(hu))
-            cu = cost + G[v][u]["weight"]
+            hu = hn[i]
+            ku = (u, key_of(hu))
+            cu = cost + ws_[i]
             if ku in closed or cu >= best_cost.get(ku, math.inf):
                 continue
             best_cost[ku] = cu

@@ -96,3 +96,74 @@ def test_resample():
     assert np.allclose(r, [[0, 0], [1, 0], [1, 1], [1, 2], [1, 3]])
     assert np.allclose(resample(np.array([[2.0, 2.0], [2.0, 2.0]]), 3), [[2, 2]] * 3)
     assert resample(pts, 1).shape == (1, 2)
+
+
+# ---------------------------------------------------------------------------------------------
+# the reduced (bitangent) visibility graph
+
+
+def _field(n, seed=0):
+    from chddp_opt.bench import obstacle_field
+
+    p = obstacle_field(seed, n)
+    return p.environment(), np.asarray(p.start[:2]), np.asarray(p.goal[:2]), p.make_system().circumradius + 0.15
+
+
+@pytest.mark.parametrize("n, seed", [(8, 0), (15, 1), (15, 2)])
+def test_bitangent_graph_keeps_every_homotopy_class(n, seed):
+    """The reduced graph finds the same k shortest classes as the full visibility graph (same
+    signatures; lengths equal up to the 1 % node shell the full graph may cut through)."""
+    env, s, g, infl = _field(n, seed)
+    fast = homotopy_paths(env, s, g, infl, k=4)
+    full = homotopy_paths(env, s, g, infl, k=4, bitangent=False)
+    assert len(fast) == len(full) == 4
+    assert [p.signature for p in fast] == [p.signature for p in full]
+    for a, b in zip(fast, full):
+        assert a.length == pytest.approx(b.length, rel=1e-4)
+        assert a.length >= b.length - 1e-12  # the full graph is a superset
+        assert _free_exact(env, a.points, infl)
+
+
+def test_bitangent_pairs_match_a_direct_tangency_check():
+    """The angle-residue test equals the definition: both ring neighbours of each corner end on
+    one side of the segment's line (random convex corners in both orientations)."""
+    from chddp_opt.seeds import _bitangent_pairs
+
+    rng = np.random.default_rng(5)
+    V = 60
+    nodes = rng.uniform(0, 10, (V, 2))
+    ang = rng.uniform(0, 2 * np.pi, V - 2)
+    turn = rng.uniform(0.05, 2.5, V - 2) * rng.choice([-1, 1], V - 2)
+    e1 = np.column_stack([np.cos(ang), np.sin(ang)])
+    e2 = np.column_stack([np.cos(ang + turn), np.sin(ang + turn)])
+    prv, nxt = nodes[2:] - 0.3 * e1, nodes[2:] + 0.3 * e2
+    ii, jj = _bitangent_pairs(nodes, prv, nxt)
+    got = set(zip(ii.tolist(), jj.tolist()))
+
+    def tangent(a, b):
+        if a < 2:
+            return True
+        d, u, v = nodes[b] - nodes[a], prv[a - 2] - nodes[a], nxt[a - 2] - nodes[a]
+        c1 = d[0] * u[1] - d[1] * u[0]
+        c2 = d[0] * v[1] - d[1] * v[0]
+        return c1 * c2 >= 0
+
+    want = {(i, j) for i in range(V) for j in range(i + 1, V) if tangent(i, j) and tangent(j, i)}
+    assert got == want
+    assert 0 < len(want) < V * (V - 1) // 2 // 2  # the test prunes, and keeps some
+
+
+def test_seeds_in_a_50_obstacle_field():
+    """50 squares: three distinct classes, shortest first, exactly clear of the inflated
+    obstacles, through a graph with far fewer edges than node pairs."""
+    from chddp_opt.seeds import visibility_graph
+
+    env, s, g, infl = _field(50)
+    paths = homotopy_paths(env, s, g, infl, k=3)
+    assert len(paths) == 3 and len({p.signature for p in paths}) == 3
+    assert [p.length for p in paths] == sorted(p.length for p in paths)
+    for p in paths:
+        assert _free_exact(env, p.points, infl) and path_is_free(env, p.points, infl)
+        assert p.length >= np.linalg.norm(g - s)
+    nodes, edges, _ = visibility_graph(env, s, g, infl)
+    assert len(edges) < 0.01 * len(nodes) ** 2
