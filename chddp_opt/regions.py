@@ -49,7 +49,7 @@ __all__ = [
 
 TOL = 1e-9
 _MARGIN = 1e-7  # regions keep this distance from the inflated obstacles (IRIS is ~1e-6 accurate)
-_CACHE_VERSION = "regions-v1"
+_CACHE_VERSION = "regions-v2"  # v2: nearest pieces first in clutter (LOCAL_PIECES)
 
 
 class RegionTest(enum.Enum):
@@ -260,9 +260,40 @@ def convex_pieces(poly: Polygon) -> list[Polygon]:
     return pieces
 
 
+def _clip_box(A: np.ndarray, b: np.ndarray, box: tuple[float, float, float, float]) -> Polygon:
+    """Polygon of {x : A x <= b} within box = (xmin, ymin, xmax, ymax), by clipping the box with
+    each half-plane in turn (Sutherland-Hodgman; exact up to rounding, no LP). Empty when
+    nothing with area is left. For compute_regions, whose regions always lie in the domain box."""
+    x0, y0, x1, y1 = box
+    P = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]], float)
+    for a, c in zip(np.asarray(A, float).reshape(-1, 2), np.asarray(b, float).reshape(-1)):
+        if len(P) < 3:
+            break
+        s = P @ a - c  # > 0: outside
+        inside = s <= 0
+        if inside.all():
+            continue
+        if not inside.any():
+            P = P[:0]
+            break
+        out = []
+        for i in range(len(P)):
+            j = (i + 1) % len(P)
+            if inside[i]:
+                out.append(P[i])
+            if inside[i] != inside[j]:  # the edge crosses the line: add the crossing
+                t = s[i] / (s[i] - s[j])
+                out.append(P[i] + t * (P[j] - P[i]))
+        P = np.array(out)
+    if len(P) < 3:
+        return Polygon()
+    poly = Polygon(P)
+    return poly if poly.is_valid and poly.area > 0 else Polygon()
+
+
 def _separate(A: np.ndarray, b: np.ndarray, pieces: list[Polygon], piece_vertices: list[np.ndarray],
-              margin: float) -> np.ndarray:
-    """Make every convex obstacle piece lie at least ``margin`` outside {A x <= b}.
+              margin: float, box: tuple[float, float, float, float]) -> np.ndarray:
+    """Make every convex obstacle piece lie at least ``margin`` outside {A x <= b} (in box).
 
     IRIS's separating hyperplanes are only accurate to its solver tolerance (obstacle vertices end
     up ~1e-6 inside the region). For each piece closer than ``margin`` to the region, the face
@@ -270,14 +301,14 @@ def _separate(A: np.ndarray, b: np.ndarray, pieces: list[Polygon], piece_vertice
     """
     b = b.copy()
     norms = np.linalg.norm(A, axis=1)
-    poly = region_polygon(A, b)
+    poly = _clip_box(A, b, box)
     for piece, V in zip(pieces, piece_vertices):            # V: (k, 2)
         if poly.is_empty or shapely.distance(poly, piece) >= margin:
             continue
         sep = np.min(V @ A.T - b, axis=0) / norms          # (f,): signed separation per face
         j = int(np.argmax(sep))
         b[j] -= (margin - sep[j]) * norms[j]
-        poly = region_polygon(A, b)
+        poly = _clip_box(A, b, box)
     return b
 
 
@@ -345,6 +376,11 @@ def _save(path: Path, reg: RegionSet) -> None:
             os.remove(tmp)
 
 
+#: IRIS is given all obstacle pieces up to this many; beyond it (clutter) the nearest ones first,
+#: then any the region reaches (see compute_regions)
+LOCAL_PIECES = 16
+
+
 def compute_regions(
     env: Environment,
     inflation: float,
@@ -362,6 +398,15 @@ def compute_regions(
     Then seeds greedily at the max-clearance point of the uncovered free space until
     ``coverage >= coverage_target`` or ``max_regions`` regions exist. Deterministic.
     cache_dir: if given, results are stored there as ``<sha256 of the inputs>.npz`` and reused.
+
+    Scaling: IRIS's cost per region grows with the number of obstacles it is given (45 ms for
+    50 pieces, 17 ms for 16). With more than ``LOCAL_PIECES`` convex obstacle pieces, each IRIS
+    call gets the LOCAL_PIECES pieces nearest its seed; a region that then meets a piece it was
+    not given (tested exactly, with an STRtree) is grown again with those pieces added, until
+    it meets none. So every region is collision free against all pieces, in clutter a region
+    is bounded by its near obstacles anyway (the regions hardly change), and the time per
+    region no longer grows with the number of obstacles. With at most LOCAL_PIECES pieces IRIS
+    gets every piece, as before.
     """
     from pydrake.geometry.optimization import HPolyhedron, Iris, IrisOptions, VPolytope
 
@@ -382,7 +427,7 @@ def compute_regions(
     if free.is_empty or free_area <= 0:
         raise ValueError("free space is empty for this inflation")
     (x0, y0), (x1, y1) = env.workspace
-    domain = HPolyhedron.MakeBox([x0 + inflation, y0 + inflation], [x1 - inflation, y1 - inflation])
+    full_box = (x0 + inflation, y0 + inflation, x1 - inflation, y1 - inflation)
     inflated = env.inflated_obstacles(inflation)
     obstacles = []
     piece_vertices: list[np.ndarray] = []
@@ -393,6 +438,10 @@ def compute_regions(
             pieces.append(piece)
             piece_vertices.append(v)
             obstacles.append(HPolyhedron(VPolytope(v.T)))
+    domain = HPolyhedron.MakeBox([full_box[0], full_box[1]], [full_box[2], full_box[3]])
+    piece_arr = np.array(pieces, dtype=object)
+    tree = shapely.STRtree(pieces) if pieces else None
+    local = len(pieces) > LOCAL_PIECES
     inflated_union = unary_union(inflated) if inflated else Polygon()
     shapely.prepare(free)
 
@@ -404,22 +453,40 @@ def compute_regions(
     b_list: list[np.ndarray] = []
     polys: list[Polygon] = []
     covered = Polygon()
+    cov = [0.0]  # coverage of the regions so far, updated when one is added
 
-    def coverage() -> float:
-        return float(shapely.intersection(covered, free).area / free_area) if polys else 0.0
+    def iris(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, Polygon] | None:
+        """IRIS from p against every piece: (A, b, polygon), or None if IRIS failed."""
+        if local:  # the nearest pieces first; more only where the region reaches them
+            d = shapely.distance(piece_arr, shapely.Point(float(p[0]), float(p[1])))
+            idx = set(np.argsort(d, kind="stable")[:LOCAL_PIECES].tolist())
+        else:
+            idx = set(range(len(pieces)))
+        while True:
+            use = sorted(idx)
+            try:
+                hp = Iris([obstacles[i] for i in use], np.asarray(p, float), domain, opts)
+            except Exception:  # IRIS can fail on a sample right at an obstacle: skip that seed
+                return None
+            A, b = np.array(hp.A()), np.array(hp.b())
+            keep = np.linalg.norm(A, axis=1) > 1e-12
+            A, b = A[keep], b[keep]
+            b = _separate(A, b, [pieces[i] for i in use], [piece_vertices[i] for i in use], _MARGIN, full_box)
+            poly = _clip_box(A, b, full_box)
+            if not local or poly.is_empty:
+                return A, b, poly
+            hit = set(tree.query(poly, predicate="dwithin", distance=_MARGIN).tolist()) - idx
+            if not hit:
+                return A, b, poly
+            idx |= hit
 
     def grow(p: np.ndarray) -> bool:
         """Run IRIS from p; keep the region if it is non-degenerate. Returns True if kept."""
         nonlocal covered
-        try:
-            hp = Iris(obstacles, np.asarray(p, float), domain, opts)
-        except Exception:  # IRIS can fail on a sample right at an obstacle: skip that seed
+        got = iris(p)
+        if got is None:
             return False
-        A, b = np.array(hp.A()), np.array(hp.b())
-        keep = np.linalg.norm(A, axis=1) > 1e-12
-        A, b = A[keep], b[keep]
-        b = _separate(A, b, pieces, piece_vertices, _MARGIN)
-        poly = region_polygon(A, b)
+        A, b, poly = got
         if poly.is_empty or poly.area <= 1e-9 * free_area:
             return False
         if polys and shapely.difference(poly, covered).area <= 1e-9 * free_area:
@@ -428,6 +495,7 @@ def compute_regions(
         b_list.append(b)
         polys.append(poly)
         covered = shapely.union(covered, poly)
+        cov[0] = float(shapely.intersection(covered, free).area / free_area)
         return True
 
     def usable(p: np.ndarray) -> bool:
@@ -441,14 +509,14 @@ def compute_regions(
 
     if seed_points is not None:
         for p in np.asarray(seed_points, dtype=float).reshape(-1, 2):
-            if len(polys) >= max_regions or coverage() >= coverage_target:
+            if len(polys) >= max_regions or cov[0] >= coverage_target:
                 break
             if usable(p):
                 grow(p)
 
     failures = 0
     blocked = Polygon()  # small disks around seeds that failed, so they are not picked again
-    while len(polys) < max_regions and coverage() < coverage_target and failures < 5:
+    while len(polys) < max_regions and cov[0] < coverage_target and failures < 5:
         taken = shapely.union(covered, blocked)
         uncovered = shapely.difference(free, taken) if not taken.is_empty else free
         best = _best_uncovered_point(uncovered)
@@ -461,8 +529,8 @@ def compute_regions(
 
     # coverage from the regions only (the failure markers are not regions)
     union = unary_union(polys) if polys else Polygon()
-    cov = float(shapely.intersection(union, free).area / free_area) if polys else 0.0
-    reg = RegionSet(tuple(A_list), tuple(b_list), cov, time.perf_counter() - t0, float(inflation))
+    cov_final = float(shapely.intersection(union, free).area / free_area) if polys else 0.0
+    reg = RegionSet(tuple(A_list), tuple(b_list), cov_final, time.perf_counter() - t0, float(inflation))
     if path is not None:
         _save(path, reg)
     return reg
