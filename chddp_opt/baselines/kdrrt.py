@@ -78,7 +78,7 @@ class KDRRTOptions:
     min_control_steps: int = 1
     max_control_steps: int = 10
     goal_bias: float = 0.05
-    goal_spread: float = 0.0
+    goal_spread: float = 3.0
     angle_weight: float = 0.5
     max_iterations: int = 300_000
     time_limit: float = 60.0
@@ -457,9 +457,10 @@ def solve_then_chddp(problem: Problem, options: SolveOptions | None = None, *,
     starting p, then stage 2; ``"stage2"`` keeps the KDRRT modes and runs stage 2 from its controls
     (:func:`chddp_opt.pipeline.solve_from_trajectory`). time_limit bounds the KDRRT part only.
     stages: ``kdrrt`` then the pipeline's ``stage1``, ``stage2``; timings add ``kdrrt``;
-    ``extra["kdrrt"]`` holds the KDRRT plan's cost, mode switches and horizon. When the refined
-    trajectory is not a valid solution but the KDRRT plan is, the KDRRT plan is returned
-    (``extra["origin"] = "kdrrt"``, with the reason); otherwise ``extra["origin"] = "chddp"``.
+    ``extra["kdrrt"]`` holds the KDRRT plan's cost, mode switches and horizon. The cheaper valid
+    trajectory of the two is returned: the refined one (``extra["origin"] = "chddp"``), or the KDRRT
+    plan when the refinement failed or costs more (``extra["origin"] = "kdrrt"``, with the reason;
+    the stage records still show what CHDDP did).
     """
     if how not in ("stage1", "stage2"):
         raise ValueError(f"how: 'stage1' or 'stage2', got {how!r}")
@@ -481,9 +482,10 @@ def solve_then_chddp(problem: Problem, options: SolveOptions | None = None, *,
     timings["total"] = time.perf_counter() - t_start
     stages = dict(kdrrt=base.stages["kdrrt"], **refined.stages)
     extra = dict(refined.extra, kdrrt=initial, how=how)
-    if refined.success:
+    if refined.success and refined.cost <= base.cost:
         return dataclasses.replace(refined, seed=p.seed, stages=stages, timings=timings,
                                    extra=dict(extra, origin="chddp"))
-    why = f"CHDDP refinement failed ({refined.status.value}: {refined.reason}); KDRRT plan kept"
+    why = ("the refined trajectory costs more than the KDRRT plan; KDRRT plan kept" if refined.success
+           else f"CHDDP refinement failed ({refined.status.value}: {refined.reason}); KDRRT plan kept")
     return dataclasses.replace(base, stages=stages, timings=timings, reason=why,
                                extra=dict(extra, origin="kdrrt"))
