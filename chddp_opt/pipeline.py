@@ -19,13 +19,13 @@ import numpy as np
 
 from .environment import Environment
 from .evaluation import Score, mode_switches, score
-from .objective import ObjectiveWeights
+from .objective import ObjectiveWeights, evaluate
 from .paths import densify
 from .problem import Problem
 from .regions import RegionSet, compute_regions
 from .result import Result, SolveStatus, StageRecord, StageStatus
 from .seeds import SeedPath, homotopy_paths, rrt_path, seed_from_points
-from .stage1 import Stage1Options, Stage1Result, reference_states, solve_stage1
+from .stage1 import Stage1Options, Stage1Result, reference_states, solve_stage1, track
 from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
 from .systems import HybridSystem
 
@@ -71,6 +71,15 @@ class SolveOptions:
         multi_start: when no candidate succeeds, rerun both stages on the shortest seed from each
             single mode (p one-hot), then with a ``multi_start_factor`` times longer horizon (when
             the problem does not fix it), until one succeeds.
+        modes_min_lengths: the mode-sequence search after stage 2 tries merging every run of one
+            mode shorter than each of these lengths (knots), in turn (empty: no search).
+        switch_weights, single_mode_starts, stage2_runs: the stage-1 portfolio per seed path.
+            Stage 1 runs as plain HDDP and, when switching costs something, once per weight of
+            its switching (total-variation) term (in units of the problem's switch cost, see
+            ``Stage1Options.switch_weight``), from uniform modes and from each single mode.
+            The distinct mode sequences are ranked by the original objective of their stage-1
+            trajectory plus the switching cost; stage 2 runs on each seed's best and on the
+            ``stage2_extra`` next best over all seeds.
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
@@ -87,6 +96,10 @@ class SolveOptions:
     max_regions: int = 30
     multi_start: bool = True
     multi_start_factor: float = 1.6
+    modes_min_lengths: tuple[int, ...] = (3, 10, 25)
+    switch_weights: tuple[float, ...] = (1.0,)
+    single_mode_starts: bool = True
+    stage2_extra: int = 1
     weights: ObjectiveWeights = ObjectiveWeights()
     stage1: Stage1Options = Stage1Options()
     stage2: Stage2Options = Stage2Options()
@@ -119,6 +132,12 @@ class Context:
     def x0(self) -> np.ndarray:
         return np.asarray(self.problem.start, float)
 
+    @property
+    def switch_cost(self) -> float:
+        """Cost of one mode switch: the problem's ``mode_switch_cost``, else the system's default."""
+        c = getattr(self.problem, "mode_switch_cost", None)
+        return self.system.mode_switch_cost if c is None else float(c)
+
     def score(self, us: np.ndarray, modes: np.ndarray) -> Score:
         p = self.problem
         return score(self.system, self.env, self.x0, p.goal, p.goal_tolerance, us, modes, self.options.weights)
@@ -141,6 +160,7 @@ class Candidate:
     score: Score
     origin: str = "stage 2"
     note: str = ""
+    modes_record: StageRecord | None = None  # the mode-sequence search, when it ran
 
     xs = property(lambda self: self.score.xs)
     cost = property(lambda self: self.score.cost)
@@ -165,7 +185,10 @@ class Candidate:
         return ddp.K if (ddp is not None and self.origin == "stage 2") else None
 
     def stages(self) -> dict:
-        return dict(stage1=self.stage1.record, stage2=self.stage2.record)
+        out = dict(stage1=self.stage1.record, stage2=self.stage2.record)
+        if self.modes_record is not None:
+            out["modes"] = self.modes_record
+        return out
 
     def to_json(self) -> dict:
         return dict(signature=list(self.seed_path.signature), source=self.seed_path.source,
@@ -197,13 +220,17 @@ def choose_horizon(system: HybridSystem, path_length: float, x0: np.ndarray, opt
     return int(np.clip(steps, options.min_steps, options.max_steps))
 
 
-def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
-                    ref: np.ndarray | None = None, us_init: np.ndarray | None = None) -> Candidate:
-    """Stage 1 then stage 2 on one seed path with T steps.
+def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
+                     ref: np.ndarray | None = None, us_init: np.ndarray | None = None
+                     ) -> tuple[np.ndarray, list[tuple[float, Stage1Result]]]:
+    """Stage 1 from several starts on one seed path with T steps; returns (ref, ranked) where
+    ranked lists (rank value, Stage1Result) for each distinct mode sequence, best first.
 
-    p_init: (N_a,) or (T, N_a) initial relaxed modes of stage 1; ref: (T+1, n) reference states
-    (default: the seed path resampled); us_init: (T, m) initial controls of stage 1. Pure in
-    ``ctx``: the result depends only on its arguments.
+    Starts: plain HDDP and, when switching costs something, HDDP with its switching term
+    (``options.switch_weights``) from uniform modes and from each single mode (when no p_init
+    is given). Rank value: the original objective of the stage-1 trajectory (collision-unaware)
+    plus the switching cost. p_init: (N_a,) or (T, N_a); ref: (T+1, n) (default: the seed
+    path resampled); us_init: (T, m).
     """
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
@@ -211,8 +238,45 @@ def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarra
         ref = reference_states(system, seed_path.points, x0, goal, T)
     if p_init is not None:
         p_init = np.broadcast_to(np.asarray(p_init, float), (T, system.n_modes)).copy()
-    s1 = solve_stage1(system, x0, goal, tol, ref, opts.stage1, us_init=us_init, p_init=p_init)
-    return _finish(ctx, seed_path, T, s1, ref)
+    c_sw = ctx.switch_cost
+    starts = [(0.0, p_init)]
+    if c_sw > 0 and system.n_modes > 1:
+        for w in opts.switch_weights:
+            starts.append((w, p_init))
+            if p_init is None and opts.single_mode_starts:
+                starts += [(w, np.tile(np.eye(system.n_modes)[a], (T, 1))) for a in range(system.n_modes)]
+    ranked = []
+    for w, p0 in starts:
+        s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
+                          p_init=p0, switch_cost=c_sw)
+        if any(np.array_equal(s1.modes, r[1].modes) for r in ranked):
+            continue  # the same mode sequence: stage 2 would repeat itself
+        j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
+        ranked.append((j + c_sw * mode_switches(s1.modes), s1))
+    ranked.sort(key=lambda r: r[0])
+    return ref, ranked
+
+
+def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
+                    ref: np.ndarray | None = None, us_init: np.ndarray | None = None) -> Candidate:
+    """Stage 1 (its portfolio, :func:`stage1_portfolio`) then stage 2 on the best
+    ``1 + options.stage2_extra`` mode sequences of one seed path; the better is kept.
+
+    Pure in ``ctx``: the result depends only on its arguments.
+    """
+    ref, ranked = stage1_portfolio(ctx, seed_path, T, p_init, ref, us_init)
+    best = None
+    for _, s1 in ranked[:1 + ctx.options.stage2_extra]:
+        c = _finish(ctx, seed_path, T, s1, ref)
+        best = c if best is None or _better(c, best, ctx.switch_cost) else best
+    return best
+
+
+def _better(a: Candidate, b: Candidate, switch_cost: float) -> bool:
+    """a beats b: success first, then objective plus switching cost."""
+    if a.success != b.success:
+        return a.success
+    return a.cost + switch_cost * mode_switches(a.modes) < b.cost + switch_cost * mode_switches(b.modes)
 
 
 def solve_candidate_fixed_modes(ctx: Context, seed_path: SeedPath, us: np.ndarray, modes: np.ndarray,
@@ -249,6 +313,79 @@ def _finish(ctx: Context, seed_path: SeedPath, T: int, s1: Stage1Result, ref: np
     return best
 
 
+def merge_short_segments(modes: np.ndarray, min_length: int) -> np.ndarray:
+    """modes (T,) with every constant-mode run shorter than min_length knots merged into a
+    neighbour (the longer one), shortest run first, until none is left."""
+    modes = np.array(modes, int)
+    while True:
+        starts = np.flatnonzero(np.r_[True, np.diff(modes) != 0])
+        ends = np.r_[starts[1:], len(modes)]
+        lengths = ends - starts
+        if len(lengths) <= 1 or lengths.min() >= min_length:
+            return modes
+        i = int(np.argmin(lengths))
+        left = lengths[i - 1] if i > 0 else -1
+        right = lengths[i + 1] if i + 1 < len(lengths) else -1
+        modes[starts[i]:ends[i]] = modes[starts[i] - 1] if left >= right else modes[ends[i]]
+
+
+def _carry_controls(us: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndarray:
+    """Initial controls for a changed mode sequence: at each knot whose mode changed, the control of
+    the nearest unchanged knot that has the new mode (controls mean different things per mode)."""
+    us = np.array(us, float)
+    same = old == new
+    for t in np.flatnonzero(~same):
+        for d in range(1, len(new)):
+            hits = [k for k in (t - d, t + d) if 0 <= k < len(new) and same[k] and new[k] == new[t]]
+            if hits:
+                us[t] = us[hits[0]]
+                break
+    return us
+
+
+def refine_modes(ctx: Context, cand: Candidate, lengths: tuple[int, ...] | None = None) -> Candidate:
+    """Local search over the mode sequence of a solved candidate, after stage 2.
+
+    For each minimum segment length L (``options.modes_min_lengths``), every constant-mode run
+    shorter than L is merged into a neighbour; the current trajectory is re-tracked with the new
+    modes (:func:`chddp_opt.stage1.track`) and stage 2 re-run from there. A change is kept only when
+    the result is a valid solution whose objective plus switching cost is lower. Returns the best
+    candidate found (``cand`` itself when nothing helped), with the search's record.
+    """
+    t0 = time.perf_counter()
+    system, problem, opts = ctx.system, ctx.problem, ctx.options
+    x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
+    c_sw = ctx.switch_cost
+    total = lambda c: c.cost + c_sw * mode_switches(c.modes)
+    best, tried, kept, iterations = cand, [], [], 0
+    switches0 = mode_switches(cand.modes)
+    for L in (opts.modes_min_lengths if lengths is None else lengths):
+        if not best.success:
+            break
+        modes = merge_short_segments(best.modes, L)
+        if np.array_equal(modes, best.modes):
+            continue
+        us0 = _carry_controls(best.us, best.modes, modes)
+        _, us_t, tr = track(system, x0, goal, tol, best.xs, modes, us0, opts.stage1)
+        feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
+        s2 = solve_stage2(system, x0, goal, tol, modes, us_t, best.xs, feas, opts.stage2, opts.weights,
+                          guide=best.stage2.segment_regions)
+        iterations += tr.iterations + s2.record.iterations
+        tried.append(int(L))
+        if s2.ddp is None:
+            continue
+        c = replace(best, stage2=s2, us=s2.ddp.ws, modes=modes, score=ctx.score(s2.ddp.ws, modes),
+                    origin="stage 2")
+        if c.success and total(c) < total(best) - 1e-9 * abs(total(best)):
+            best = c
+            kept.append(int(L))
+    record = StageRecord(StageStatus.CONVERGED, iterations, time.perf_counter() - t0,
+                         details=dict(switch_cost=c_sw, tried=tried, kept=kept, switches_before=switches0,
+                                      switches_after=mode_switches(best.modes)))
+    note = best.note if not kept else f"{best.note}; merged runs shorter than {kept[-1]} knots".lstrip("; ")
+    return replace(best, modes_record=record, note=note)
+
+
 def solve_from_trajectory(problem: Problem, xs: np.ndarray, us: np.ndarray, modes: np.ndarray,
                           options: SolveOptions = SolveOptions(), how: str = "stage1",
                           method: str = "chddp") -> Result:
@@ -276,8 +413,11 @@ def solve_from_trajectory(problem: Problem, xs: np.ndarray, us: np.ndarray, mode
     else:
         c = solve_candidate_fixed_modes(ctx, sp, us, modes)
     timings.update(stage1=c.stage1.record.seconds, stage2=c.stage2.record.seconds)
+    if options.modes_min_lengths and c.success:
+        c = refine_modes(ctx, c)
+        timings["modes"] = c.modes_record.seconds
     timings["total"] = time.perf_counter() - t_start
-    return _result(problem, system, method, options.seed, [c], [sp], timings)
+    return _result(problem, system, method, options.seed, [c], [sp], timings, ctx.switch_cost)
 
 
 def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
@@ -318,16 +458,27 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     timings["regions"] = time.perf_counter() - t
     ctx = Context(problem, system, env, regions, options)
 
-    def run(sp: SeedPath, T: int, p_init=None) -> Candidate:
-        c = solve_candidate(ctx, sp, T, p_init)
-        timings["stage1"] += c.stage1.record.seconds
-        timings["stage2"] += c.stage2.record.seconds
-        return c
-
     def horizon(sp: SeedPath) -> int:
         return problem.horizon or choose_horizon(system, sp.length, start, options.horizon, options.seed)
 
-    candidates = [run(sp, horizon(sp)) for sp in seeds]
+    def finish(sp, T, s1, ref) -> Candidate:
+        c = _finish(ctx, sp, T, s1, ref)
+        timings["stage2"] += c.stage2.record.seconds
+        return c
+
+    t = time.perf_counter()
+    portfolios = [(sp, horizon(sp)) for sp in seeds]
+    portfolios = [(sp, T, *stage1_portfolio(ctx, sp, T)) for sp, T in portfolios]
+    timings["stage1"] += time.perf_counter() - t
+    # stage 2 on each seed's best stage-1 result, then on the next best over all seeds
+    candidates = [finish(sp, T, ranked[0][1], ref) for sp, T, ref, ranked in portfolios]
+    pool = sorted(((ranked[k][0], i, k) for i, (_, _, _, ranked) in enumerate(portfolios)
+                   for k in range(1, len(ranked))), key=lambda r: r[0])
+    for _, i, k in pool[:options.stage2_extra]:
+        sp, T, ref, ranked = portfolios[i]
+        c = finish(sp, T, ranked[k][1], ref)
+        if _better(c, candidates[i], ctx.switch_cost):
+            candidates[i] = c
     if not any(c.success for c in candidates) and options.multi_start:
         # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
         # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
@@ -338,20 +489,31 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         if problem.horizon is None:
             starts += [(int(options.multi_start_factor * T0), a) for a in [None] + singles]
         for T, a in starts:
-            c = run(seeds[0], T, None if a is None else np.eye(system.n_modes)[a])
+            t = time.perf_counter()
+            ref, ranked = stage1_portfolio(ctx, seeds[0], T, None if a is None else np.eye(system.n_modes)[a])
+            timings["stage1"] += time.perf_counter() - t
+            c = finish(seeds[0], T, ranked[0][1], ref)
             how = f"multi-start T={T}" + ("" if a is None else f" from mode {a}")
             candidates.append(replace(c, note=f"{how}; {c.note}".rstrip("; ")))
             if c.success:
                 break
+    # the mode-sequence search on the best successful candidate
+    ok = [i for i, c in enumerate(candidates) if c.success]
+    if ok and options.modes_min_lengths:
+        i = min(ok, key=lambda i: candidates[i].cost + ctx.switch_cost * mode_switches(candidates[i].modes))
+        candidates[i] = refine_modes(ctx, candidates[i])
+        timings["modes"] = candidates[i].modes_record.seconds
     timings["total"] = time.perf_counter() - t_start
-    return _result(problem, system, "chddp", options.seed, candidates, seeds, timings)
+    return _result(problem, system, "chddp", options.seed, candidates, seeds, timings, ctx.switch_cost)
 
 
 def _result(problem: Problem, system: HybridSystem, method: str, seed: int, candidates: list,
-            seeds: list, timings: dict) -> Result:
-    """The best candidate as a Result (successful ones first, then the least bad), all kept."""
+            seeds: list, timings: dict, switch_cost: float = 0.0) -> Result:
+    """The best candidate as a Result (successful ones first, by objective plus switching cost;
+    then the least bad), all kept."""
     ok = [c for c in candidates if c.success]
-    best = min(ok or candidates, key=lambda c: (not c.collision.collision_free, not c.reached_goal, c.cost))
+    best = min(ok or candidates, key=lambda c: (not c.collision.collision_free, not c.reached_goal,
+                                                 c.cost + switch_cost * mode_switches(c.modes)))
     if ok:
         status, reason = SolveStatus.SOLVED, ""
     elif not best.collision.collision_free:

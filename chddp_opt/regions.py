@@ -45,6 +45,8 @@ __all__ = [
     "region_polygon",
     "convex_pieces",
     "obstacle_pieces",
+    "segment_separating_regions",
+    "workspace_halfspaces",
 ]
 
 TOL = 1e-9
@@ -607,3 +609,54 @@ def patch_regions(regions: RegionSet, env: Environment, verts: np.ndarray, seg: 
         new_b.append(region[1])
         t = end - 1  # segments t .. end-2 are now covered
     return regions.extended(new_A, new_b) if new_A else regions
+
+
+def workspace_halfspaces(env: Environment) -> tuple[np.ndarray, np.ndarray]:
+    """The workspace box as A (4, 2), b (4,): {x : A x <= b}."""
+    (x0, y0), (x1, y1) = env.workspace
+    return np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]]), np.array([x1, -x0, y1, -y0])
+
+
+def segment_separating_regions(env: Environment, verts: np.ndarray, pieces_per_segment: int = 12,
+                               margin: float = _MARGIN) -> tuple[RegionSet, np.ndarray]:
+    """One convex free region per segment of a trajectory, grown around it.
+
+    verts: (T+1, k, 2) footprint vertices at the knots. Region t holds the convex hull of the
+    footprints at knots t and t+1: the workspace box and, for each of the ``pieces_per_segment``
+    convex obstacle pieces nearest that hull, the half-plane through the piece's point nearest
+    the hull, normal to the nearest-point segment (the piece beyond it, the hull before it) --
+    a first-order exact description of the free space around the segment. Returns the regions
+    (region t belongs to segment t) and ok (T,) bool: False where the hull touches a piece (that
+    segment's region is then the workspace box alone and must not be used).
+    """
+    verts = np.asarray(verts, float)
+    T = len(verts) - 1
+    walls_A, walls_b = workspace_halfspaces(env)
+    pieces = np.array(obstacle_pieces(env), dtype=object)
+    ok = np.ones(T, bool)
+    if T == 0:
+        return RegionSet((), (), 0.0, 0.0, 0.0, n_iris=0), ok
+    if len(pieces) == 0:
+        A = tuple(walls_A.copy() for _ in range(T))
+        return RegionSet(A, tuple(walls_b.copy() for _ in range(T)), 0.0, 0.0, 0.0, n_iris=0), ok
+    pairs = np.concatenate([verts[:-1], verts[1:]], axis=1)  # (T, 2k, 2)
+    hulls = shapely.convex_hull(shapely.multipoints(pairs))
+    lines = shapely.shortest_line(hulls[:, None], pieces[None, :])  # (T, P)
+    xy = shapely.get_coordinates(lines.ravel()).reshape(T, len(pieces), 2, 2)
+    d = xy[:, :, 1] - xy[:, :, 0]
+    dist = np.linalg.norm(d, axis=-1)  # (T, P)
+    touching = dist <= 1e-12
+    ok = ~touching.any(axis=1)
+    nrm = d / np.where(dist > 0, dist, 1.0)[..., None]
+    off = np.sum(nrm * xy[:, :, 1], axis=-1) - margin
+    keep = np.argsort(dist, axis=1)[:, :pieces_per_segment]
+    A_out, b_out = [], []
+    for t in range(T):
+        if not ok[t]:
+            A_out.append(walls_A.copy())
+            b_out.append(walls_b.copy())
+            continue
+        j = keep[t]
+        A_out.append(np.vstack([walls_A, nrm[t, j]]))
+        b_out.append(np.concatenate([walls_b, off[t, j]]))
+    return RegionSet(tuple(A_out), tuple(b_out), 0.0, 0.0, 0.0, n_iris=0), ok

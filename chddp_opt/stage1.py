@@ -41,6 +41,10 @@ class Stage1Options:
         tracking_delta: pseudo-Huber width of the tracking cost (metres / radians).
         position_weight, angle_weight: tracking weights of pose positions and other state entries.
         control_weight: weight of the control term; goal_weight: terminal goal term.
+        switch_weight: stage-1 weight of a mode switch per unit of the problem's mode-switch cost
+            (stage 1's objective is about a tenth of the original one's scale: control 0.1, goal
+            10); the switching term is the total variation of p, smoothed with a pseudo-Huber of
+            width switch_delta.
         ddp: options of each inner DDP solve.
     """
 
@@ -53,6 +57,8 @@ class Stage1Options:
     angle_weight: float = 0.1
     control_weight: float = 0.1
     goal_weight: float = 10.0
+    switch_weight: float = 0.0
+    switch_delta: float = 0.05
     ddp: DDPOptions = field(default_factory=lambda: DDPOptions(max_iter=60, tol_cost=1e-6))
 
     def __post_init__(self):
@@ -86,24 +92,40 @@ class Stage1Result:
 
 def relaxed_model(system: HybridSystem, options: Stage1Options) -> KnotModel:
     """The stage-1 knot model (cached by the system's value and the options that shape it)."""
-    return _relaxed_model(system, options.tracking_delta, options.control_weight, options.goal_weight)
+    return _relaxed_model(system, options.tracking_delta, options.control_weight, options.goal_weight,
+                          options.switch_delta)
 
 
 @lru_cache(maxsize=32)
 def _relaxed_model(system: HybridSystem, tracking_delta: float, control_weight: float,
-                   goal_weight: float) -> KnotModel:
+                   goal_weight: float, switch_delta: float) -> KnotModel:
+    """State z = (x, q): the system state and, with several modes, the previous knot's p (so that
+    the switching term can compare p_t with p_{t-1}); control w = (u, p).
+
+    Per-knot parameters r = (reference state, tracking weights, C_ST, switching weight).
+    """
     n, m, na = system.n, system.m, system.n_modes
-    x, w = ca.SX.sym("x", n), ca.SX.sym("w", m + na)
+    nq = na if na > 1 else 0
+    z, w = ca.SX.sym("z", n + nq), ca.SX.sym("w", m + na)
+    x, q_prev = z[:n], z[n:]
     u, p = w[:m], w[m:]
-    r = ca.SX.sym("r", 2 * n + 1)  # reference state, tracking weights, C_ST
-    ref, q, c_st = r[:n], r[n:2 * n], r[2 * n]
+    r = ca.SX.sym("r", 2 * n + 2)
+    ref, q, c_st, c_sw = r[:n], r[n:2 * n], r[2 * n], r[2 * n + 1]
     e = state_error(x, ref, system.angle_indices)
     tracking = ca.dot(q, pseudo_huber(e, tracking_delta))
     sparsity = c_st * sum(sparsity_tent(p[a], na) for a in range(na)) if na > 1 else ca.SX(0)
+    # total variation of p (a smoothed L1 norm, 1 per full switch between two one-hot modes):
+    # convex, and it favours piecewise-constant mode sequences
+    switching = (c_sw * 0.5 * ca.sum1(pseudo_huber(p - q_prev, switch_delta)) / float(pseudo_huber(1.0, switch_delta))
+                 if nq else ca.SX(0))
+    f = system.relaxed(x, u, p)
+    if nq:
+        f = ca.vertcat(f, p)
     rT = ca.SX.sym("rT", 2 * n)
     return build_model(
-        f"{system.name}_relaxed", x, w, r, system.relaxed(x, u, p),
-        {"tracking": tracking, "control": control_cost(system, u, control_weight), "sparsity": sparsity},
+        f"{system.name}_relaxed_tv", z, w, r, f,
+        {"tracking": tracking, "control": control_cost(system, u, control_weight), "sparsity": sparsity,
+         "switching": switching},
         rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], goal_weight)}, simplex=(m, m + na),
         linearised=("sparsity",))
 
@@ -145,11 +167,12 @@ def fill_idle_modes(system: HybridSystem, xs: np.ndarray, us: np.ndarray, modes:
 
 def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, ref: np.ndarray,
                  options: Stage1Options = Stage1Options(), us_init: np.ndarray | None = None,
-                 p_init: np.ndarray | None = None) -> Stage1Result:
+                 p_init: np.ndarray | None = None, switch_cost: float = 0.0) -> Stage1Result:
     """Run stage 1 (HDDP) tracking ``ref`` (T+1, n); returns the mode sequence and its trajectory.
 
     us_init (T, m), p_init (T, N_a): initial controls and relaxed modes (default: mid-box controls,
-    uniform p).
+    uniform p). switch_cost: the problem's cost per mode switch (stage 1 weighs it by
+    ``options.switch_weight``).
     """
     t0 = time.perf_counter()
     n, m, na = system.n, system.m, system.n_modes
@@ -158,9 +181,10 @@ def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     q = np.full(n, options.angle_weight)
     ix, iy, _ = system.pose
     q[[ix, iy]] = options.position_weight
-    params = np.zeros((T, 2 * n + 1))
+    params = np.zeros((T, 2 * n + 2))
     params[:, :n] = ref[:-1]  # the running cost at knot t acts on x_t
     params[:, n:2 * n] = q
+    params[1:, 2 * n + 1] = options.switch_weight * switch_cost  # no previous mode at t = 0
     lo_u, hi_u = np.max(system.lower, axis=0), np.min(system.upper, axis=0)  # bounds all modes share
     lower = np.tile(np.concatenate([lo_u, np.zeros(na)]), (T, 1))
     upper = np.tile(np.concatenate([hi_u, np.ones(na)]), (T, 1))
@@ -170,14 +194,14 @@ def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     if p_init is None:
         p_init = np.full((T, na), 1.0 / na)
     ws = np.hstack([us_init, p_init])
+    z0 = np.concatenate([x0, p_init[0] if na > 1 else []]).astype(float)
     c_st = options.c_st_init
     iterations, outer = 0, 0
     res = None
     inner = Counter()
     for outer in range(1, options.max_outer + 1):
         params[:, 2 * n] = c_st
-        ocp = OCP(model, np.asarray(x0, float), params.copy(), np.concatenate([goal, tol]).astype(float),
-                  lower, upper)
+        ocp = OCP(model, z0, params.copy(), np.concatenate([goal, tol]).astype(float), lower, upper)
         res = solve_ddp(ocp, ws, options.ddp)
         iterations += res.iterations
         inner[res.status.value] += 1
@@ -186,7 +210,8 @@ def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
             break
         c_st *= options.c_st_factor
     p = ws[:, m:]
-    modes = fill_idle_modes(system, res.xs[:-1], ws[:, :m], np.argmax(p, axis=1))
+    xs = res.xs[:, :n]
+    modes = fill_idle_modes(system, xs[:-1], ws[:, :m], np.argmax(p, axis=1))
     one_hot = bool(np.all(p.max(axis=1) >= 1 - options.one_hot_tol))
     seconds = time.perf_counter() - t0
     if one_hot:
@@ -198,6 +223,35 @@ def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
                   f"rounded to the most likely mode")
     record = StageRecord(status, iterations, seconds, reason,
                          dict(one_hot=one_hot, outer_iterations=outer, c_st=c_st, inner=dict(inner)))
-    return Stage1Result(xs=res.xs, us=ws[:, :m].copy(), p=p.copy(), modes=modes, one_hot=one_hot,
+    return Stage1Result(xs=xs, us=ws[:, :m].copy(), p=p.copy(), modes=modes, one_hot=one_hot,
                         outer_iterations=outer, iterations=iterations, c_st=c_st, seconds=seconds,
                         record=record, last=res)
+
+
+def track(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, ref: np.ndarray,
+          modes: np.ndarray, us_init: np.ndarray, options: Stage1Options = Stage1Options()
+          ) -> tuple[np.ndarray, np.ndarray, DDPResult]:
+    """Controls that follow ref (T+1, n) as closely as stage 1's tracking cost asks, with the modes
+    (T,) fixed: the stage-1 model with p held at one-hot by its bounds (no sparsity, no switching).
+
+    Used to carry a trajectory over to a changed mode sequence. Returns xs (T+1, n), us (T, m) and
+    the DDP result.
+    """
+    n, m, na = system.n, system.m, system.n_modes
+    modes = np.asarray(modes, int)
+    T = len(modes)
+    model = relaxed_model(system, options)
+    q = np.full(n, options.angle_weight)
+    ix, iy, _ = system.pose
+    q[[ix, iy]] = options.position_weight
+    params = np.zeros((T, 2 * n + 2))
+    params[:, :n] = ref[:-1]
+    params[:, n:2 * n] = q
+    P = np.eye(na)[modes]
+    lower = np.hstack([system.lower[modes], P])
+    upper = np.hstack([system.upper[modes], P])
+    z0 = np.concatenate([x0, P[0] if na > 1 else []]).astype(float)
+    ocp = OCP(model, z0, params, np.concatenate([goal, tol]).astype(float), lower, upper)
+    us0 = np.clip(np.asarray(us_init, float), system.lower[modes], system.upper[modes])
+    res = solve_ddp(ocp, np.hstack([us0, P]), options.ddp)
+    return res.xs[:, :n], res.ws[:, :m].copy(), res

@@ -16,7 +16,7 @@ RANK = {
     "models": 2,
     "ddp": 3, "objective": 3, "problem": 3,
     "evaluation": 4, "regions": 4, "seeds": 4,
-    "result": 5,
+    "result": 5, "polish": 5,
     "stage1": 6,
     "stage2": 7,
     "pipeline": 8,

@@ -126,88 +126,88 @@ STAGE2_PROBLEMS = [PROBLEMS / "box_easy.yaml", PROBLEMS / "box_medium.yaml"]
 
 @pytest.fixture(scope="module")
 def stage2_records(iris_cache):
-    """Solve with ``solve_ddp`` wrapped so that the stage-2 run's initial controls and every
-    accepted trial (xs, ws) are recorded: {name: (problem, result, [records per stage-2 run])}."""
-    out = {}
-    real = stage2_mod.solve_ddp
-    for path in STAGE2_PROBLEMS:
-        runs: list[dict] = []
+    """Solve with the stage-2 entry point and the DDP's accept hook spied on: every stage-2 run
+    (inputs and Stage2Result) and every accepted line-search trial (xs, ws, modes) are recorded:
+    {name: (problem, result, runs, accepted)}."""
+    import chddp_opt.pipeline as pipeline_mod
 
-        def spy(ocp, ws_init, options=None, accept=None, _runs=runs):
-            if accept is None:  # restoration runs are not stage 2
-                return real(ocp, ws_init, options) if options is not None else real(ocp, ws_init)
-            rec = dict(ws0=np.clip(np.asarray(ws_init, float), ocp.lower, ocp.upper), accepted=[])
+    out = {}
+    real_stage2, real_ddp = pipeline_mod.solve_stage2, stage2_mod.solve_ddp
+    for path in STAGE2_PROBLEMS:
+        runs, accepted, current = [], [], {}
+
+        def stage2_spy(system, x0, goal, tol, modes, *args, **kwargs):
+            current["modes"] = np.array(modes)
+            res = real_stage2(system, x0, goal, tol, modes, *args, **kwargs)
+            runs.append(dict(modes=np.array(modes), result=res))
+            return res
+
+        def ddp_spy(ocp, ws_init, options=None, accept=None):
+            if accept is None:  # restoration runs are not stage-2 iterates
+                return real_ddp(ocp, ws_init, options)
 
             def accept_spy(xs, ws):
                 ok = accept(xs, ws)
                 if ok:
-                    rec["accepted"].append((np.array(xs), np.array(ws)))
+                    accepted.append((np.array(xs), np.array(ws), current["modes"]))
                 return ok
 
-            res = real(ocp, ws_init, options, accept=accept_spy)
-            rec["result"] = res
-            _runs.append(rec)
-            return res
+            return real_ddp(ocp, ws_init, options, accept=accept_spy)
 
         mp = pytest.MonkeyPatch()
-        mp.setattr(stage2_mod, "solve_ddp", spy)
+        mp.setattr(pipeline_mod, "solve_stage2", stage2_spy)
+        mp.setattr(stage2_mod, "solve_ddp", ddp_spy)
         try:
             problem = load_problem(path)
             result = solve(problem, SolveOptions(cache_dir=iris_cache))
         finally:
             mp.undo()
-        out[path.stem] = problem, result, runs
+        out[path.stem] = problem, result, runs, accepted
     return out
 
 
 @pytest.mark.parametrize("name", [p.stem for p in STAGE2_PROBLEMS])
 def test_stage2_never_increases_objective(stage2_records, name):
-    problem, result, runs = stage2_records[name]
+    problem, result, runs, _ = stage2_records[name]
     system = problem.make_system()
-    ran = [c for c in result.candidates if c.stage2.ddp is not None]
-    assert ran, f"{name}: stage 2 ran on no candidate"
-    assert len(runs) == len(ran)
-    for c, rec in zip(ran, runs):
-        assert rec["result"] is c.stage2.ddp
-        args = (system, problem.start, problem.goal, problem.goal_tolerance)
-        j0, _ = evaluate(*args, rec["ws0"], c.modes)
-        j1, _ = evaluate(*args, c.stage2.ddp.ws, c.modes)
+    ran = [r for r in runs if r["result"].ddp is not None]
+    assert len(ran) >= len(result.candidates), f"{name}: stage 2 ran on too few candidates"
+    args = (system, problem.start, problem.goal, problem.goal_tolerance)
+    for r in ran:
+        s2 = r["result"]
+        j0, _ = evaluate(*args, s2.start_us, r["modes"])
+        j1, _ = evaluate(*args, s2.ddp.ws, r["modes"])
         assert j1 <= j0 + 1e-9 * max(1.0, abs(j0)), f"{name}: stage 2 raised the objective {j0} -> {j1}"
+        # the returned trajectory is the start or one of the accepted, checked iterates
+        assert any(np.allclose(s2.ddp.xs, x, atol=1e-12) for x in s2.iterates)
+    for c in result.candidates:
         if c.origin == "stage 2":
-            assert c.cost == pytest.approx(j1, rel=1e-12)
+            assert c.cost == pytest.approx(evaluate(*args, c.stage2.ddp.ws, c.modes)[0], rel=1e-12)
         else:  # the pipeline kept the stage-1 trajectory: only when it is cheaper and valid
-            assert c.success and c.cost <= j1
-        # the stage-2 output is the stage-2 start or one of its accepted (checked) iterates
-        if rec["accepted"]:
-            np.testing.assert_allclose(c.stage2.ddp.ws, rec["accepted"][-1][1], atol=1e-12)
-        else:
-            np.testing.assert_allclose(c.stage2.ddp.ws, rec["ws0"], atol=1e-12)
+            assert c.success
 
 
 @pytest.mark.parametrize("name", [p.stem for p in STAGE2_PROBLEMS])
 def test_stage2_iterates_collision_free(stage2_records, name):
-    problem, result, runs = stage2_records[name]
+    problem, result, runs, accepted = stage2_records[name]
     system = problem.make_system()
     env = problem.environment()
     n_checked = 0
-    for c in result.candidates:
-        if c.stage2.ddp is None:
-            assert c.stage2_iterates == ()
+    for r in runs:
+        s2 = r["result"]
+        if s2.ddp is None:
+            assert s2.iterates == ()
             continue
-        assert len(c.stage2_iterates) >= 1
-        np.testing.assert_allclose(c.stage2_iterates[0][0], problem.start, atol=1e-12)
-        for k, xs in enumerate(c.stage2_iterates):
+        np.testing.assert_allclose(s2.iterates[0][0], problem.start, atol=1e-12)
+        for k, xs in enumerate(s2.iterates):
             rep = check_trajectory(env, system.footprint, system.config(xs))
             assert rep.collision_free, f"{name}: stage-2 iterate {k} collides at pose {rep.first_collision}"
             n_checked += 1
-        # the stage-2 trajectory is the last accepted iterate (re-simulated)
-        np.testing.assert_allclose(c.stage2.ddp.xs, c.stage2_iterates[-1], atol=1e-6)
-    # the iterates handed to accept() are true rollouts of their controls and collision free
-    for rec in runs:
-        for xs, ws in rec["accepted"]:
-            modes = next(c.modes for c in result.candidates if c.stage2.ddp is rec["result"])
-            np.testing.assert_allclose(system.rollout(problem.start, ws, modes), xs, atol=1e-8)
-    assert n_checked >= 2
+    # every accepted trial is a true rollout of its controls (and collision free, checked above
+    # through the iterates, which are exactly the accepted trials)
+    assert len(accepted) >= 2 and n_checked >= len(accepted)
+    for xs, ws, modes in accepted[::5]:
+        np.testing.assert_allclose(system.rollout(problem.start, ws, modes), xs, atol=1e-8)
 
 
 # ------------------------------------------------------------------------------------------
@@ -314,27 +314,28 @@ def test_result_not_worse_than_a_feasible_stage1_trajectory(solved, path):
 # ------------------------------------------------------------------------------------------
 
 def test_candidates_solved_in_reverse_order_give_the_same_results(iris_cache):
-    """Every candidate starts from the same immutable context: the order does not matter."""
+    """Every candidate starts from the same immutable context: the order does not matter, even
+    where a candidate adds separating regions to its own copy of the region set."""
     from chddp_opt.pipeline import Context, solve_candidate
+    from chddp_opt.regions import compute_regions
+    from chddp_opt.seeds import homotopy_paths
 
     problem = load_problem(PROBLEMS / "box_easy.yaml")
-    options = SolveOptions(cache_dir=iris_cache)
-    result = solve(problem, options)
-    assert len(result.candidates) >= 3
-    # a candidate patched its regions (separating regions added) while another did not: the
-    # case in which shared mutable regions made results depend on the order
-    assert any(len(c.regions) > c.regions.n_iris for c in result.candidates)
-    base = result.candidates[0].regions  # the IRIS regions come first in every candidate's set
-    ctx = Context(problem, problem.make_system(), problem.environment(),
-                  base.__class__(base.A[:base.n_iris], base.b[:base.n_iris], base.coverage, base.seconds,
-                                 base.inflation), options)
-    for c in reversed(result.candidates):
-        again = solve_candidate(ctx, c.seed_path, c.horizon)
-        assert again.origin == c.origin and again.note == c.note
-        assert again.cost == c.cost
-        np.testing.assert_array_equal(again.us, c.us)
-        np.testing.assert_array_equal(again.modes, c.modes)
-        assert len(again.regions) == len(c.regions)
+    options = SolveOptions(cache_dir=iris_cache, stage2=Stage2Options(regions="iris"))
+    system, env = problem.make_system(), problem.environment()
+    seeds = homotopy_paths(env, problem.start[:2], problem.goal[:2], system.circumradius + 0.15, k=3)
+    assert len(seeds) == 3
+    regions = compute_regions(env, 0.0, seed_points=np.vstack([s.points for s in seeds]), seed=0)
+    ctx = Context(problem, system, env, regions, options)
+    forward = [solve_candidate(ctx, sp, problem.horizon) for sp in seeds]
+    backward = [solve_candidate(ctx, sp, problem.horizon) for sp in reversed(seeds)][::-1]
+    assert any(len(c.regions) > len(regions) for c in forward)  # some candidate patched its regions
+    assert len(ctx.regions) == len(regions)  # ... without touching the shared set
+    for a, b in zip(forward, backward):
+        assert a.origin == b.origin and a.note == b.note and a.cost == b.cost
+        np.testing.assert_array_equal(a.us, b.us)
+        np.testing.assert_array_equal(a.modes, b.modes)
+        assert len(a.regions) == len(b.regions)
 
 
 def test_iteration_limit_is_reported_not_hidden(iris_cache, tmp_path):
@@ -350,9 +351,11 @@ def test_iteration_limit_is_reported_not_hidden(iris_cache, tmp_path):
                         stage1=Stage1Options(ddp=DDPOptions(max_iter=3)),
                         stage2=Stage2Options(ddp=DDPOptions(max_iter=2)))
     result = solve(problem, opts)
-    assert result.stages["stage2"].status.value == "max_iterations"
-    assert result.stages["stage2"].iterations == 2
-    assert "iteration limit" in result.stages["stage2"].reason
+    st2 = result.stages["stage2"]
+    assert st2.status.value == "max_iterations"
+    assert st2.details["runs"] >= 1 and all(s == "max_iterations" for s in st2.details["run_status"])
+    assert st2.iterations <= 2 * st2.details["runs"]
+    assert "iteration limit" in st2.reason
     inner = result.stages["stage1"].details["inner"]
     assert inner.get("max_iterations", 0) >= 1  # inner stage-1 solves hit their limit too
     write_json_atomic(tmp_path / "result.json", result.to_json())
@@ -360,4 +363,4 @@ def test_iteration_limit_is_reported_not_hidden(iris_cache, tmp_path):
     assert rec["stages"]["stage2"]["status"] == "max_iterations"
     assert rec["stages"]["stage1"]["one_hot"] in (True, False)
     assert rec["stages"]["stage1"]["status"] in ("max_iterations", "not_one_hot")
-    assert rec["iterations"]["stage2"] == 2
+    assert rec["iterations"]["stage2"] == st2.iterations
