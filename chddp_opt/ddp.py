@@ -71,16 +71,19 @@ def _chol_solve(L, b, nf):
 
 
 def _dims(n: int, m: int) -> tuple[tuple, tuple]:
-    """Sizes passed to the kernels as the lengths of tuples: a tuple's length is part of its
-    numba type, so n and m are compile-time constants inside the kernels (loops of 2-10 trips
-    unroll and the small matrices stay in registers: the backward pass runs about 4x faster
-    than with run-time sizes). Each (n, m) is compiled once per machine and kept in numba's
-    on-disk cache (see :func:`warm_up`)."""
+    """The state and control sizes passed to the kernels as the lengths of tuples: a tuple's
+    length is part of its numba type, so n and m are compile-time constants inside the backward
+    pass (its 2-10 trip loops unroll and the small matrices stay in registers: the knot algebra
+    runs about 3x faster than with run-time sizes, 0.18 against 0.57 us per knot on the
+    unicycle; with n alone constant 0.35). Each (n, m) is compiled once per machine (3-4 s) and
+    kept in numba's on-disk cache; :func:`warm_up` compiles a list ahead of time. The
+    active-set QP, which runs only at knots with a bound or the simplex in play, keeps run-time
+    sizes and is compiled once for all."""
     return (0,) * n, (0,) * m
 
 
 @nb.njit(cache=True)
-def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_iter, nshape, mshape):
+def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_iter):
     """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
 
     Primal active set from d = 0 (feasible: the nominal control satisfies the bounds).
@@ -88,7 +91,7 @@ def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_i
     is not positive definite on the free set, or QP_MAX_ITER if the active set did not settle
     within max_iter changes (the caller raises the regularisation in both cases).
     """
-    n, m = len(nshape), len(mshape)  # compile-time constants (see _dims)
+    m, n = Qux.shape  # run-time sizes: one compile serves every model (see _dims)
     # state: 0 free, -1 at lower, +1 at upper, 2 fixed (lo == hi); idx: free indices
     for i in range(m):
         d[i] = 0.0
@@ -379,8 +382,7 @@ def _backward(ctx, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, 
         if _interior_newton(Huu, Qu, lo, hi, Qux, d, Kt, free[t], L, y, tmp, no_eq, nshape, mshape):
             code = QP_OK
         else:
-            code = _qp_ws(Huu, Qu, lo, hi, a, Qux, d, Kt, free[t], L, HF, y, z, tmp, state, idx, qp_iter,
-                         nshape, mshape)
+            code = _qp_ws(Huu, Qu, lo, hi, a, Qux, d, Kt, free[t], L, HF, y, z, tmp, state, idx, qp_iter)
         if code != QP_OK:
             if native:  # a retry with a larger mu reuses D: fill the knots not reached
                 for tt in range(t):
@@ -423,9 +425,34 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter) -> int:
     """The knot QP for H (m, m), Qux (m, n), with its own integer work arrays."""
     m, n = Qux.shape
     return _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, np.zeros(m, np.int64),
-                  np.empty(m, np.int64), max_iter, *_dims(n, m))
+                  np.empty(m, np.int64), max_iter)
 
 
+
+
+def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
+    """Compile (or load from numba's on-disk cache) the backward-pass kernels for each state and
+    DDP control size (n, m) in ``sizes``, and the QP, rollout and derivative kernels, without
+    solving anything; returns seconds per size. Run once after installing (``make install``),
+    so that no first solve pays numba's compile (3-4 s per size and 5 s for the rest, more on a
+    loaded machine). Stage 1 solves with m = controls + modes, stage 2 with m = controls."""
+    from .models import warm_up as warm_models
+
+    warm_models()
+    out = {}
+    for n, m in sizes:
+        t = time.perf_counter()
+        T = 2
+        xs, ws = np.zeros((T + 1, n)), np.zeros((T, m))
+        D = np.zeros((T, n + n * n + n * m + 1 + n + m + n * n + m * n + m * m))
+        DT = np.zeros(1 + n + n * n)
+        lo, hi = np.full((T, m), -1.0), np.full((T, m), 1.0)
+        z1, zi = np.zeros(1), np.zeros(1, np.int64)
+        _backward(np.zeros(6, np.int64), zi, z1, zi.copy(), zi.copy(), xs, ws, np.zeros((T, 0)), np.zeros(0),
+                  D, DT, False, 1.0, lo, hi, np.zeros(m), np.zeros((T, m)), np.zeros((T, m, n)),
+                  np.zeros((T, m), np.bool_), 5, *_dims(n, m))
+        out[(n, m)] = time.perf_counter() - t
+    return out
 
 
 # ----------------------------------------------------------------------------------------------

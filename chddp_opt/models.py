@@ -143,6 +143,24 @@ def native_derivatives(ctx, iw, w, argv, resv, xs, ws, params, rT, D, DT) -> Non
     terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
 
 
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the knot-call kernels: their types do not depend on
+    the model, so one call serves every model."""
+    n, m = 1, 1
+    ctx = np.zeros(6, np.int64)
+    iw, w, argv, resv = np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64), np.zeros(1, np.int64)
+    xs, ws, params = np.zeros((1, n)), np.zeros((0, m)), np.zeros((0, 0))
+    # compiled for the argument types only (never run: there is no function at address 0)
+    for f, args in ((native_rollout, (ctx, iw, w, argv, resv, np.zeros(n), xs, ws, np.zeros((0, m)),
+                                      np.zeros((0, m, n)), np.zeros(1), ws.copy(), ws.copy(), params,
+                                      np.zeros(0), xs.copy(), ws.copy(), np.zeros(1), np.zeros(3))),
+                    (native_derivatives, (ctx, iw, w, argv, resv, xs, ws, params, np.zeros(0),
+                                          np.zeros((0, 3)), np.zeros(3))),
+                    (knot_diff, (ctx, iw, w, argv, resv, xs, ws, params, np.zeros((0, 3)), 0))):
+        f.compile(tuple(nb.typeof(a) for a in args))
+    terminal_diff.compile(tuple(nb.typeof(a) for a in (ctx, iw, w, argv, resv, xs, np.zeros(0), np.zeros(3))))
+
+
 def _library_path(f: ca.Function) -> str | None:
     """Path of the shared library an External CasADi function was loaded from (its serialised
     form names it), or None."""

@@ -342,3 +342,19 @@ def test_gains_are_made_on_first_access_about_the_returned_trajectory():
     np.testing.assert_array_equal(res.k, k)
     np.testing.assert_array_equal(res.free, free)
     assert res.cost_terms["terminal"] > 0 and sum(res.cost_terms.values()) == pytest.approx(res.cost, rel=1e-12)
+
+
+def test_warm_up_compiles_exactly_what_a_solve_uses():
+    """After warm_up((n, m)) a solve of that size adds no numba signature (so a warm-up at install
+    time leaves nothing for the first solve to compile)."""
+    from chddp_opt import ddp, models
+
+    ddp.warm_up(((3, 2),))
+    kernels = (ddp._backward, ddp._interior_newton, ddp._qp_ws, models.native_rollout, models.knot_diff,
+               models.terminal_diff)
+    before = {k: set(k.signatures) for k in kernels}
+    _, ocp = unicycle_ocp(30, bound=0.3)  # bounds bind: the active-set QP runs too
+    res = solve_ddp(ocp, np.zeros((30, 2)), DDPOptions(stop="expected"))
+    assert res.K is not None and np.any(~res.free)
+    for k in kernels:
+        assert set(k.signatures) == before[k], f"{k.__name__} compiled a new signature"
