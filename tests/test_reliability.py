@@ -271,12 +271,11 @@ def test_truncated_library_heals_through_the_command(tmp_path):
     assert third.returncode == 0 and _stderr_lines(third.stderr) == [], third.stderr
 
 
-@pytest.mark.parametrize("how", ["home_is_a_file", "cache_is_a_file"])
-def test_unusable_home_or_cache_still_solves(tmp_path, how):
+def test_home_that_is_a_file_still_solves(tmp_path):
+    """Before: a traceback. (A cache folder under a file, or read-only: tests/test_compiled.py.)"""
     (tmp_path / "file").write_text("")
-    env = _env(HOME=str(tmp_path / "file")) if how == "home_is_a_file" else _env(CHDDP_CACHE=str(tmp_path / "file"))
-    if how == "home_is_a_file":
-        env.pop("CHDDP_CACHE", None)
+    env = _env(HOME=str(tmp_path / "file"))
+    env.pop("CHDDP_CACHE", None)
     proc = subprocess.run(_chddp() + ["solve", str(MAZE), "--quiet"], capture_output=True, text=True, timeout=600,
                           cwd=str(ROOT), env=env)
     assert proc.returncode == 0, proc.stderr
