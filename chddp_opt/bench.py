@@ -1,10 +1,16 @@
-"""Benchmarks: ``chddp bench speed`` (DDP core vs Crocoddyl) and ``chddp bench pipeline``.
+"""Benchmarks: ``chddp bench speed`` (DDP core vs Crocoddyl), ``chddp bench pipeline`` and
+``scaling`` (seed / regions / total time against the number of obstacles and the horizon).
 
-Timings are medians over repeated runs after a warm-up, measured side by side in one process.
+The machine is shared, so every comparison is measured side by side: the competitors run
+interleaved, run by run (alternating which goes first), after a warm-up, and the minimum and the
+median over the repeats are reported; ratios are ours over theirs from those statistics.
+Crocoddyl is pinned to one thread (``ShootingProblem.nthreads = 1``: its default of two OpenMP
+threads over both cores measured the machine's load, ratios swinging from 0.07 to 4.0).
 """
 
 from __future__ import annotations
 
+import os
 import statistics
 import time
 import tracemalloc
@@ -41,32 +47,113 @@ def _median_time(fn, repeats: int) -> tuple[float, object]:
     return statistics.median(times), out
 
 
-def speed(horizons=(100, 200, 400), repeats: int = 15) -> list[dict]:
-    """Microseconds per knot per DDP iteration, ours and Crocoddyl's BoxFDDP, same unicycle problem."""
+def interleaved(fns: dict, repeats: int) -> dict[str, dict]:
+    """Time each callable of ``fns`` (name -> fn) ``repeats`` times, interleaved run by run with
+    the order rotating, after one warm-up each. Returns name -> {min, median, times, out} (seconds;
+    out: the last return value)."""
+    names = list(fns)
+    outs = {k: fns[k]() for k in names}  # warm-up
+    times: dict[str, list[float]] = {k: [] for k in names}
+    for r in range(repeats):
+        order = names[r % len(names):] + names[:r % len(names)]
+        for k in order:
+            t = time.perf_counter()
+            outs[k] = fns[k]()
+            times[k].append(time.perf_counter() - t)
+    return {k: dict(min=min(v), median=statistics.median(v), times=v, out=outs[k]) for k, v in times.items()}
+
+
+def crocoddyl_unicycle(T: int, x0=UNICYCLE_X0, weights=(1.0, 1.0)):
+    """Crocoddyl's built-in unicycle over T knots, one thread."""
     try:
         import crocoddyl
     except ImportError as e:
         raise RuntimeError("crocoddyl is not installed: pip install 'chddp_opt[bench]'") from e
+    model = crocoddyl.ActionModelUnicycle()
+    model.costWeights = np.asarray(weights, float)
+    problem = crocoddyl.ShootingProblem(np.asarray(x0, float), [model] * T, model)
+    problem.nthreads = 1  # SPEC 8: two OpenMP threads on a shared 2-core machine measure the load
+    return problem
+
+
+def _crocoddyl_iterations(problem, th_stop: float) -> tuple[int, float]:
+    """(iterations, cost) of one BoxFDDP solve, iterations counted by a callback (called once
+    per iteration; ``solver.iter`` is the 0-based index of the last one)."""
+    import crocoddyl
+
+    class Count(crocoddyl.CallbackAbstract):
+        def __init__(self):
+            crocoddyl.CallbackAbstract.__init__(self)
+            self.n = 0
+
+        def __call__(self, solver):
+            self.n += 1
+
+    s = crocoddyl.SolverBoxFDDP(problem)
+    s.th_stop = th_stop
+    cb = Count()
+    s.setCallbacks([cb])
+    s.solve([], [], 200)
+    return cb.n, float(s.cost)
+
+
+def speed(horizons=(100, 200, 400, 1000, 2000), repeats: int = 15,
+          tolerances=(1e-9, 5e-5)) -> list[dict]:
+    """Our DDP core against Crocoddyl's BoxFDDP (one thread) on the same unicycle problem.
+
+    For each horizon T and stopping threshold ``tol`` (both solvers stop when the expected
+    improvement of the step, Crocoddyl's ``stop_ = |d0 + 0.5 d1|``, is below ``tol``: ours with
+    ``DDPOptions(stop="expected", tol_expected=tol)``; 1e-9 is Crocoddyl's ``SolverDDP`` default and
+    gives SPEC 8's converged costs, 5e-5 is BoxFDDP's default), the two solves run interleaved
+    ``repeats`` times. One row per (T, tol):
+
+    - ``ratio_per_iter``, ``ratio_total``: ours over Crocoddyl, time per iteration and per solve,
+      from the minima over the repeats; ``*_median``: from the medians.
+    - ``ours_*`` / ``crocoddyl_*``: ``total_ms_min``, ``total_ms_median``, ``us_per_knot_iter``
+      (minimum), iterations (backward passes, Crocoddyl's counted by a callback), cost.
+    - ``same_cost``: the costs agree to 1e-6 relative; ``load``: the 1-minute load average before
+      and after the row (two cores: above 1 the machine was shared).
+    """
     rows = []
-    opts = DDPOptions(mu_init=1e-9)
     for T in horizons:
         ocp = unicycle_ocp(T)
-        t_ours, res = _median_time(lambda: solve_ddp(ocp, np.zeros((T, 2)), opts), repeats)
-        model = crocoddyl.ActionModelUnicycle()
-        model.costWeights = np.array([1.0, 1.0])
-        problem = crocoddyl.ShootingProblem(np.array(UNICYCLE_X0), [model] * T, model)
+        problem = crocoddyl_unicycle(T)
+        for tol in tolerances:
+            import crocoddyl
 
-        def croc():
-            s = crocoddyl.SolverBoxFDDP(problem)
-            s.solve([], [], 100)
-            return s
+            opts = DDPOptions(stop="expected", tol_expected=tol, mu_init=1e-9)  # Crocoddyl's reg_min
+            zeros = np.zeros((T, 2))
 
-        t_croc, s = _median_time(croc, repeats)
-        ours = t_ours / res.iterations / T * 1e6
-        theirs = t_croc / max(s.iter, 1) / T * 1e6
-        rows.append(dict(T=T, ours_us_per_knot_iter=round(ours, 3), crocoddyl_us_per_knot_iter=round(theirs, 3),
-                         ratio=round(ours / theirs, 3), ours_cost=res.cost, crocoddyl_cost=float(s.cost),
-                         ours_iterations=res.iterations, crocoddyl_iterations=int(s.iter)))
+            def croc():
+                s = crocoddyl.SolverBoxFDDP(problem)
+                s.th_stop = tol
+                s.solve([], [], 200)
+                return s
+
+            load0 = os.getloadavg()[0]
+            stats = interleaved({"ours": lambda: solve_ddp(ocp, zeros, opts), "crocoddyl": croc}, repeats)
+            load1 = os.getloadavg()[0]
+            res = stats["ours"]["out"]
+            croc_iters, croc_cost = _crocoddyl_iterations(problem, tol)
+            it = {"ours": res.iterations, "crocoddyl": croc_iters}
+            row = dict(T=T, tol=tol, crocoddyl_threads=problem.nthreads)
+            for who in ("ours", "crocoddyl"):
+                st = stats[who]
+                row[f"{who}_total_ms_min"] = round(st["min"] * 1e3, 4)
+                row[f"{who}_total_ms_median"] = round(st["median"] * 1e3, 4)
+                row[f"{who}_us_per_knot_iter"] = round(st["min"] / it[who] / T * 1e6, 4)
+                row[f"{who}_iterations"] = it[who]
+            row["ours_cost"], row["crocoddyl_cost"] = float(res.cost), croc_cost
+            per_iter = lambda who, key: stats[who][key] / it[who]
+            row["ratio_per_iter"] = round(per_iter("ours", "min") / per_iter("crocoddyl", "min"), 4)
+            row["ratio_per_iter_median"] = round(per_iter("ours", "median") / per_iter("crocoddyl", "median"), 4)
+            row["ratio_total"] = round(stats["ours"]["min"] / stats["crocoddyl"]["min"], 4)
+            row["ratio_total_median"] = round(stats["ours"]["median"] / stats["crocoddyl"]["median"], 4)
+            row["ratio"] = row["ratio_per_iter"]  # the earlier name of ratio_per_iter
+            row["same_cost"] = bool(abs(res.cost - croc_cost) <= 1e-6 * abs(croc_cost))
+            row["ours_status"] = res.status.value
+            row["load"] = [round(load0, 2), round(load1, 2)]
+            rows.append(row)
     return rows
 
 
@@ -102,26 +189,272 @@ def shipped_problems() -> list[str]:
     return sorted(str(p) for p in root.glob("*.yaml"))
 
 
-def pipeline(paths=None, runs: int = 5) -> list[dict]:
-    """Median wall time of the whole pipeline and of each stage per problem, after a warm-up
-    (compiled code and IRIS regions cached, as on a user's second run)."""
+def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None) -> list[dict]:
+    """Wall time of the whole pipeline and of each stage on each problem (default: the shipped
+    ones), cold and warm, interleaved over the problems round by round.
+
+    - ``first_s``: the first solve of the problem in this process with an empty IRIS cache: it
+      also pays loading (or compiling, when the on-disk caches are empty) the problem's compiled
+      models and numba kernels; ``compile_s`` = first_s - cold_min_s estimates that part.
+    - ``cold_*``: ``cold_runs`` rounds, each with an empty IRIS cache for every problem (regions
+      computed; compiled code already loaded).
+    - ``warm_*``: ``runs`` rounds with the IRIS regions cached (a user's second run).
+    Minimum and median of each; the stage times (regions_s, seed_s, stage1_s, stage2_s) are warm
+    medians (``median_total_s`` = warm_median_s). ``cost_spread``: max - min cost over all
+    runs (0 when the pipeline is deterministic). ``options``: base SolveOptions (its cache_dir is
+    replaced).
+    """
     import tempfile
+    from dataclasses import replace
 
     from .pipeline import SolveOptions, solve
     from .problem import load_problem
 
+    base = options or SolveOptions()
+    problems = [load_problem(p) for p in (paths or shipped_problems())]
+    first, cold, warm = {}, {p.name: [] for p in problems}, {p.name: [] for p in problems}
+    costs = {p.name: [] for p in problems}
+    with tempfile.TemporaryDirectory() as root:
+        for i, problem in enumerate(problems):
+            t = time.perf_counter()
+            r = solve(problem, replace(base, cache_dir=os.path.join(root, f"first{i}")))
+            first[problem.name] = time.perf_counter() - t
+            costs[problem.name].append(r.cost)
+        for k in range(cold_runs):
+            for i, problem in enumerate(problems):
+                opts = replace(base, cache_dir=os.path.join(root, f"cold{k}-{i}"))
+                t = time.perf_counter()
+                r = solve(problem, opts)
+                cold[problem.name].append((time.perf_counter() - t, r))
+                costs[problem.name].append(r.cost)
+        warm_opts = replace(base, cache_dir=os.path.join(root, "cold0-0"))
+        for i, problem in enumerate(problems):
+            solve(problem, replace(warm_opts, cache_dir=os.path.join(root, f"first{i}")))  # fill
+        for _ in range(runs):
+            for i, problem in enumerate(problems):
+                opts = replace(base, cache_dir=os.path.join(root, f"first{i}"))
+                t = time.perf_counter()
+                r = solve(problem, opts)
+                warm[problem.name].append((time.perf_counter() - t, r))
+                costs[problem.name].append(r.cost)
     rows = []
-    with tempfile.TemporaryDirectory() as cache:
-        opts = SolveOptions(cache_dir=cache)
-        for path in paths or shipped_problems():
-            problem = load_problem(path)
-            solve(problem, opts)  # warm-up: compiles, fills the IRIS cache
-            results = [solve(problem, opts) for _ in range(runs)]
-            med = lambda key: round(statistics.median(r.timings[key] for r in results), 4)
-            rows.append(dict(problem=problem.name, median_total_s=med("total"), regions_s=med("regions"),
-                             seed_s=med("seed"), stage1_s=med("stage1"), stage2_s=med("stage2"),
-                             success=all(r.success for r in results), cost=results[0].cost))
+    for problem in problems:
+        name = problem.name
+        w = [t for t, _ in warm[name]]
+        c = [t for t, _ in cold[name]]
+        res = [r for _, r in warm[name]]
+        med = lambda key: round(statistics.median(r.timings[key] for r in res), 4)
+        row = dict(problem=name, success=all(r.success for _, r in warm[name] + cold[name]),
+                   cost=res[0].cost, cost_spread=float(np.ptp(costs[name])),
+                   first_s=round(first[name], 4),
+                   cold_min_s=round(min(c), 4) if c else None,
+                   cold_median_s=round(statistics.median(c), 4) if c else None,
+                   cold_regions_s=round(statistics.median(r.timings["regions"] for _, r in cold[name]), 4)
+                   if c else None,
+                   warm_min_s=round(min(w), 4), warm_median_s=round(statistics.median(w), 4),
+                   median_total_s=round(statistics.median(w), 4), regions_s=med("regions"),
+                   seed_s=med("seed"), stage1_s=med("stage1"), stage2_s=med("stage2"))
+        row["compile_s"] = round(max(0.0, first[name] - min(c)), 4) if c else None
+        rows.append(row)
     return rows
+
+
+_COLD_SCRIPT = """
+import json, sys, time
+t0 = time.perf_counter()
+from chddp_opt.pipeline import SolveOptions, solve
+from chddp_opt.problem import load_problem
+t1 = time.perf_counter()
+p = load_problem(sys.argv[1])
+r = solve(p, SolveOptions(cache_dir=sys.argv[2]))
+t2 = time.perf_counter()
+print(json.dumps(dict(import_s=t1 - t0, solve_s=t2 - t1, success=r.success, cost=r.cost,
+                      timings=r.timings)))
+"""
+
+
+def cold_start(path: str | None = None, python: str | None = None) -> dict:
+    """A first solve in fresh processes: ``fresh`` with empty compiled-code, numba and IRIS
+    caches (a fresh clone), then ``warm_caches`` with all three caches as the first left them
+    (a user's second command). Wall seconds of the imports, of the solve and of the whole
+    process (the interpreter's start included)."""
+    import subprocess
+    import sys
+    import tempfile
+
+    path = path or shipped_problems()[0]
+    out = {}
+    with tempfile.TemporaryDirectory() as root:
+        env = dict(os.environ, CHDDP_CACHE=os.path.join(root, "compiled"),
+                   NUMBA_CACHE_DIR=os.path.join(root, "numba"))
+        for label in ("fresh", "warm_caches"):
+            t = time.perf_counter()
+            proc = subprocess.run([python or sys.executable, "-c", _COLD_SCRIPT, path, os.path.join(root, "iris")],
+                                  env=env, capture_output=True, text=True, check=True)
+            wall = time.perf_counter() - t
+            row = __import__("json").loads(proc.stdout.strip().splitlines()[-1])
+            row["process_s"] = wall
+            out[label] = row
+    out["problem"] = path
+    return out
+
+
+def obstacle_field(seed: int, n_obstacles: int, size: float = 20.0, side: float = 0.8, gap: float = 1.2,
+                   system: str = "box_pushing", horizon: int | None = None):
+    """A reproducible field of ``n_obstacles`` square obstacles (side ``side`` m, randomly rotated)
+    in the workspace [[0, 0], [size, size]], for scaling studies.
+
+    Start (1.5, 1.5) heading 0, goal (size - 1.5, size - 1.5) heading pi/2. Placement is a
+    jittered grid (random sequential placement jams long before 50 squares fit in 20 m): the
+    field is cut into k x k cells, the largest k whose cells hold a square of any rotation with
+    ``gap`` / 2 to spare on every side; the squares go into randomly chosen cells, each randomly
+    rotated and shifted inside its cell. So every two squares, and every square and wall, are at
+    least ``gap`` apart (every corridor passes a disc of diameter ``gap``), squares keep
+    ``gap + 0.5`` m from the start and goal, and the goal is always reachable. Uses
+    ``numpy.random.default_rng(seed)`` only. Returns a :class:`~chddp_opt.problem.Problem`
+    (``parse_problem``) named ``field-{n}-{seed}``; ``horizon`` fixes its horizon.
+
+    Raises ValueError when the squares do not fit (for the defaults: more than about 60).
+    """
+    from shapely import Point, Polygon
+
+    from .problem import parse_problem
+
+    rng = np.random.default_rng(seed)
+    start, goal = np.array([1.5, 1.5]), np.array([size - 1.5, size - 1.5])
+    reach = side / np.sqrt(2.0)  # half the bounding box of a square at 45 degrees
+    k = int((size - gap) // (gap + 2 * reach))
+    cell = (size - gap) / k if k > 0 else 0.0
+    polys: list = []
+    for idx in rng.permutation(k * k) if k > 0 else []:
+        if len(polys) == n_obstacles:
+            break
+        a = rng.uniform(0.0, np.pi / 2)
+        e = side * (abs(np.cos(a)) + abs(np.sin(a))) / 2  # half-extent of this rotated square
+        lo = gap / 2 + np.array([idx % k, idx // k]) * cell + gap / 2 + e
+        c = lo + rng.uniform(0.0, 1.0, 2) * (cell - gap - 2 * e)
+        R = np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+        half = side / 2
+        verts = np.round(np.array([[-half, -half], [half, -half], [half, half], [-half, half]]) @ R.T + c, 4)
+        poly = Polygon(verts)
+        if poly.distance(Point(*start)) < gap + 0.5 or poly.distance(Point(*goal)) < gap + 0.5:
+            continue
+        polys.append(poly)
+    if len(polys) < n_obstacles:
+        raise ValueError(f"n_obstacles: only {len(polys)} squares of side {side} with gaps {gap} fit in a "
+                         f"{size} m field")
+    mapping = dict(name=f"field-{n_obstacles}-{seed}", system=system, workspace=[[0.0, 0.0], [size, size]],
+                   start=[float(start[0]), float(start[1]), 0.0], goal=[float(goal[0]), float(goal[1]), 1.5708],
+                   obstacles=[np.asarray(q.exterior.coords)[:-1].tolist() for q in polys])
+    if horizon is not None:
+        mapping["horizon"] = int(horizon)
+    return parse_problem(mapping)
+
+
+def horizon_problem(T: int, path: str | None = None):
+    """A shipped box problem (default ``box_easy``) with its horizon fixed to T steps."""
+    import pathlib
+
+    import yaml
+
+    from .problem import parse_problem
+
+    path = path or str(pathlib.Path(__file__).resolve().parent.parent / "problems" / "box_easy.yaml")
+    with open(path) as f:
+        mapping = yaml.safe_load(f)
+    mapping["horizon"] = int(T)
+    mapping["name"] = f"{mapping.get('name', 'box')}-T{T}"
+    return parse_problem(mapping)
+
+
+def growth_exponent(sizes, times) -> float | None:
+    """Least-squares slope of log(time) against log(size): time ~ size^slope (None if < 2 points)."""
+    x, y = np.log(np.asarray(sizes, float)), np.log(np.maximum(np.asarray(times, float), 1e-9))
+    if len(x) < 2 or np.ptp(x) == 0:
+        return None
+    return float(np.polyfit(x, y, 1)[0])
+
+
+def scaling(obstacles=(5, 10, 20, 30, 50), horizons=(100, 200, 400, 800, 1600), seed: int = 0,
+            runs: int = 1, whole: bool = True, options=None) -> dict:
+    """Time against the number of obstacles N and against the horizon T.
+
+    Obstacles: :func:`obstacle_field` (seed, N) in a 20 m field; each run a fresh IRIS cache, so
+    regions are computed. ``whole``: the whole pipeline (``timings`` of the result: seed,
+    regions, stage1, stage2, total); otherwise only the seed paths and the regions, run as the
+    pipeline runs them. Horizon: :func:`horizon_problem` (T), whole pipeline. Sizes are
+    interleaved round by round; per size the minimum and the median over ``runs``. Exponents:
+    :func:`growth_exponent` of each quantity's minimum (the model time ~ size^p; p <= 1.1 is the
+    issue's target). Returns dict(obstacles=[rows], horizon=[rows], exponents={...}).
+    """
+    import tempfile
+    from dataclasses import replace
+
+    from .paths import densify
+    from .pipeline import SolveOptions, solve
+    from .regions import compute_regions
+    from .seeds import homotopy_paths
+
+    base = options or SolveOptions()
+
+    def seeds_and_regions(problem, cache):
+        system, env = problem.make_system(), problem.environment()
+        ix, iy, _ = system.pose
+        s, g = np.asarray(problem.start)[[ix, iy]], np.asarray(problem.goal)[[ix, iy]]
+        t = time.perf_counter()
+        paths = homotopy_paths(env, s, g, system.circumradius + base.seed_margin, k=base.homotopy_classes,
+                               max_pops=base.seed_max_pops)
+        t_seed = time.perf_counter() - t
+        t = time.perf_counter()
+        pts = np.vstack([densify(sp.points, base.densify_step) for sp in paths])
+        reg = compute_regions(env, 0.0, seed_points=pts, coverage_target=base.coverage_target,
+                              max_regions=base.max_regions, seed=base.seed, cache_dir=cache)
+        t_reg = time.perf_counter() - t
+        return dict(seed=t_seed, regions=t_reg, total=t_seed + t_reg, classes=len(paths),
+                    n_regions=len(reg), coverage=round(reg.coverage, 4))
+
+    def measure(make, sizes, full):
+        keys = ("seed", "regions", "stage1", "stage2", "total") if full else ("seed", "regions", "total")
+        samples = {n: [] for n in sizes}
+        with tempfile.TemporaryDirectory() as root:
+            for r in range(runs):
+                for n in sizes:
+                    problem = make(n)
+                    cache = os.path.join(root, f"{n}-{r}")
+                    if full:
+                        res = solve(problem, replace(base, cache_dir=cache))
+                        row = {k: res.timings.get(k, 0.0) for k in keys}
+                        row.update(success=bool(res.success), cost=float(res.cost), horizon=res.horizon)
+                    else:
+                        row = seeds_and_regions(problem, cache)
+                    samples[n].append(row)
+        rows = []
+        for n in sizes:
+            got = samples[n]
+            row = dict(size=n)
+            for k in keys:
+                vals = [g[k] for g in got]
+                row[f"{k}_min_s"] = round(min(vals), 4)
+                row[f"{k}_median_s"] = round(statistics.median(vals), 4)
+            for k in got[0]:
+                if k not in keys:
+                    row[k] = got[-1][k]
+            rows.append(row)
+        exps = {k: growth_exponent(sizes, [r[f"{k}_min_s"] for r in rows]) for k in keys}
+        return rows, {k: (round(v, 3) if v is not None else None) for k, v in exps.items()}
+
+    out: dict = {}
+    if obstacles:
+        rows, exps = measure(lambda n: obstacle_field(seed, n), list(obstacles), whole)
+        for r in rows:
+            r["obstacles"] = r.pop("size")
+        out["obstacles"], out.setdefault("exponents", {})["obstacles"] = rows, exps
+    if horizons:
+        rows, exps = measure(horizon_problem, list(horizons), True)
+        for r in rows:
+            r["T"] = r.pop("size")
+        out["horizon"], out.setdefault("exponents", {})["horizon"] = rows, exps
+    return out
 
 
 #: seeded random problems per system that the README's success rates are measured on

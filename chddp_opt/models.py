@@ -285,7 +285,8 @@ def _native_triple(md: "KnotModel"):
     terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
     want = np.asarray(md.diff(xs[0], ws[0], params[0])).ravel()
     want_T = np.asarray(md.terminal_diff(xs[1], rT)).ravel()
-    scale = 1.0 + np.abs(want).max(initial=0.0) + np.abs(want_T).max(initial=0.0)
+    both = np.concatenate([want, want_T])
+    scale = 1.0 + float(np.max(np.abs(both[np.isfinite(both)]), initial=0.0))  # NaN where CasADi has NaN
     if not (np.allclose(D[0], want, rtol=1e-12, atol=1e-12 * scale, equal_nan=True)
             and np.allclose(DT, want_T, rtol=1e-12, atol=1e-12 * scale, equal_nan=True)):
         warnings.warn(f"chddp_opt: native calls of {md.name} disagree with CasADi; using CasADi's maps",

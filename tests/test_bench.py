@@ -1,0 +1,123 @@
+"""Benchmarks: the obstacle-field generator, the interleaved timer, regions at scale, and the
+speed / scaling / pipeline functions' outputs (no timing asserts: benchmarks print numbers)."""
+
+import itertools
+
+import numpy as np
+import pytest
+import shapely
+from shapely import Polygon
+
+from chddp_opt import bench
+
+
+@pytest.mark.parametrize("n", [1, 20, 50])
+def test_obstacle_field_places_n_squares_with_the_promised_gaps(n):
+    p = bench.obstacle_field(3, n)
+    again = bench.obstacle_field(3, n)
+    assert [np.asarray(o).tolist() for o in p.obstacles] == [np.asarray(o).tolist() for o in again.obstacles]
+    polys = [Polygon(o) for o in p.obstacles]
+    assert len(polys) == n
+    for q in polys:  # squares of side 0.8 (any rotation)
+        edges = np.linalg.norm(np.diff(np.vstack([q.exterior.coords]), axis=0), axis=1)
+        assert np.allclose(edges, 0.8, atol=1e-3) and q.area == pytest.approx(0.64, rel=1e-2)
+    gaps = [a.distance(b) for a, b in itertools.combinations(polys, 2)]
+    assert not gaps or min(gaps) >= 1.2 - 1e-3
+    walls = shapely.box(0, 0, 20, 20).exterior
+    assert min(q.distance(walls) for q in polys) >= 1.2 - 1e-3
+    for xy in (p.start[:2], p.goal[:2]):
+        assert min(q.distance(shapely.Point(*xy)) for q in polys) >= 1.7 - 1e-3
+    other = bench.obstacle_field(4, n)
+    assert not all(np.array_equal(a, b) for a, b in zip(other.obstacles, p.obstacles))  # seeded
+
+
+def test_obstacle_field_refuses_what_does_not_fit():
+    with pytest.raises(ValueError, match="n_obstacles"):
+        bench.obstacle_field(0, 200)
+
+
+def test_interleaved_runs_every_callable_equally_and_reports_min_and_median():
+    calls = []
+    stats = bench.interleaved({"a": lambda: calls.append("a") or 1, "b": lambda: calls.append("b") or 2}, 4)
+    assert calls.count("a") == calls.count("b") == 5  # warm-up + 4
+    assert calls[2:4] == ["a", "b"] and calls[4:6] == ["b", "a"]  # the order rotates
+    for k, v in stats.items():
+        assert len(v["times"]) == 4 and v["min"] <= v["median"]
+    assert stats["a"]["out"] == 1 and stats["b"]["out"] == 2
+
+
+def test_growth_exponent_recovers_a_power_law():
+    n = np.array([5, 10, 20, 50])
+    assert bench.growth_exponent(n, 0.01 * n ** 1.5) == pytest.approx(1.5)
+    assert bench.growth_exponent(n, 3.0 * n * np.log(n)) == pytest.approx(1.3, abs=0.1)
+    assert bench.growth_exponent([5], [1.0]) is None
+
+
+def test_regions_in_clutter_are_collision_free_and_match_iris_on_every_piece(monkeypatch):
+    """With more pieces than LOCAL_PIECES, IRIS sees the nearest pieces first: every region is
+    still exactly clear of every obstacle, and the regions equal those of IRIS given all pieces."""
+    from chddp_opt import regions as R
+
+    p = bench.obstacle_field(1, 30)
+    env = p.environment()
+    pts = np.array([[1.5, 1.5], [5.0, 5.0], [10.0, 10.0], [15.0, 12.0]])
+    fast = R.compute_regions(env, 0.0, seed_points=pts, max_regions=12)
+    assert len(env.obstacles) > R.LOCAL_PIECES
+    obstacles = shapely.union_all([Polygon(o) for o in p.obstacles])
+    for A, b in zip(fast.A, fast.b):
+        poly = R.region_polygon(A, b)
+        assert poly.area > 0 and poly.intersection(obstacles).area == 0.0
+        assert shapely.box(0, 0, 20, 20).covers(poly)
+    monkeypatch.setattr(R, "LOCAL_PIECES", 10**6)
+    full = R.compute_regions(env, 0.0, seed_points=pts, max_regions=12)
+    assert len(full) == len(fast)
+    for i in range(len(fast)):
+        a, b = R.region_polygon(fast.A[i], fast.b[i]), R.region_polygon(full.A[i], full.b[i])
+        assert a.symmetric_difference(b).area <= 1e-3 * b.area
+    assert fast.coverage == pytest.approx(full.coverage, abs=1e-3)
+
+
+def test_clip_box_matches_the_lp_polygon():
+    """The half-plane clipping compute_regions uses gives the polygon of the LP-based helper."""
+    from chddp_opt.regions import _clip_box, region_polygon
+
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        k = int(rng.integers(3, 9))
+        ang = rng.uniform(0, 2 * np.pi, k)
+        A = np.column_stack([np.cos(ang), np.sin(ang)])
+        b = rng.uniform(0.5, 3.0, k) + A @ np.array([5.0, 5.0])
+        A_all = np.vstack([A, [[1, 0], [0, 1], [-1, 0], [0, -1]]])
+        b_all = np.concatenate([b, [10, 10, 0, 0]])
+        got, want = _clip_box(A, b, (0.0, 0.0, 10.0, 10.0)), region_polygon(A_all, b_all)
+        assert got.symmetric_difference(want).area <= 1e-9 * max(want.area, 1.0)
+
+
+def test_speed_rows_compare_like_with_like():
+    pytest.importorskip("crocoddyl")
+    rows = bench.speed(horizons=(60,), repeats=2)
+    assert [r["tol"] for r in rows] == [1e-9, 5e-5]
+    for r in rows:
+        assert r["crocoddyl_threads"] == 1 and r["same_cost"] and r["ours_status"] == "converged"
+        for k in ("ratio_per_iter", "ratio_total", "ratio_per_iter_median", "ratio_total_median"):
+            assert r[k] > 0
+        assert r["ours_total_ms_min"] <= r["ours_total_ms_median"]
+        assert r["crocoddyl_iterations"] >= 2 and r["ours_iterations"] >= 2
+    assert rows[0]["ours_cost"] == pytest.approx(rows[0]["crocoddyl_cost"], rel=1e-9)
+
+
+def test_scaling_reports_rows_and_exponents():
+    out = bench.scaling(obstacles=(3, 6), horizons=(), whole=False)
+    rows = out["obstacles"]
+    assert [r["obstacles"] for r in rows] == [3, 6]
+    for r in rows:
+        assert r["classes"] == 3 and r["n_regions"] >= 1 and r["seed_min_s"] > 0
+    assert set(out["exponents"]["obstacles"]) == {"seed", "regions", "total"}
+
+
+@pytest.mark.slow
+def test_pipeline_bench_reports_cold_and_warm():
+    rows = bench.pipeline([bench.shipped_problems()[0]], runs=1, cold_runs=1)
+    (r,) = rows
+    assert r["success"] and r["cost_spread"] <= 1e-9 * max(1.0, abs(r["cost"]))
+    assert r["warm_min_s"] <= r["warm_median_s"] and r["cold_min_s"] > 0 and r["first_s"] > 0
