@@ -431,7 +431,13 @@ def _crash_log(exc: BaseException) -> Path | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)
+    if extra:  # `bench pipeline --runs 1 A.yaml`: argparse leaves positionals after an option over
+        if args.command == "bench" and not any(e.startswith("-") for e in extra):
+            args.problems = list(args.problems) + extra
+        else:
+            parser.error(f"unrecognized arguments: {' '.join(extra)}")
     debug = getattr(args, "debug", False)
     with _signals(), _quiet_libraries():
         try:

@@ -300,9 +300,9 @@ def compile_function(f: ca.Function) -> ca.Function:
 
 
 def writable_folder(name: str) -> Path | None:
-    """``cache_dir().parent / name`` created and writable (IRIS cache, logs), else the same name
-    in this process's temporary cache folder, else None."""
-    for root in (cache_dir().parent, None):
+    """``cache_dir() / name`` created and writable (IRIS cache, logs), else the same name in this
+    process's temporary cache folder, else None."""
+    for root in (cache_dir(), None):
         if root is None:
             tmp = _fallback_dir()
             if tmp is None:

@@ -127,7 +127,10 @@ def test_result_json_has_every_spec_field(run_record):
     assert isinstance(rec["cost"], float) and math.isfinite(rec["cost"])
     assert isinstance(rec["cost_terms"], dict) and rec["cost_terms"]
     assert all(isinstance(v, float) for v in rec["cost_terms"].values())
-    assert rec["cost"] == pytest.approx(sum(rec["cost_terms"].values()), rel=1e-9, abs=1e-9)
+    # the switching term is reported beside the cost, not in it (SPEC 4)
+    assert rec["cost"] == pytest.approx(sum(v for k, v in rec["cost_terms"].items() if k != "switching"),
+                                        rel=1e-9, abs=1e-9)
+    assert rec["cost_terms"]["switching"] >= 0
     assert len(rec["goal_error"]) == problem.n
     assert isinstance(rec["min_clearance"], float) and rec["min_clearance"] > 0
     assert isinstance(rec["mode_switches"], int) and not isinstance(rec["mode_switches"], bool)
@@ -446,7 +449,8 @@ def test_internal_error_exit_3_with_a_traceback_log(tmp_path, monkeypatch, capsy
     line = _one_stderr_line(err)
     assert line.startswith("chddp: internal error: ValueError: cannot convert float NaN to integer")
     log = Path(line.split("traceback in ")[1].split(";")[0])
-    assert log.is_file() and log.parent == tmp_path / "cache" / "logs"
+    from chddp_opt.compiled import cache_dir
+    assert log.is_file() and log.parent == cache_dir() / "logs" and str(log).startswith(str(tmp_path))
     text = log.read_text()
     assert "Traceback (most recent call last)" in text and "cannot convert float NaN" in text
     assert (out / "result.json").read_text() == '{"problem": "previous"}'
@@ -575,3 +579,15 @@ def test_subprocess_stderr_lines_are_chddp_messages(subprocess_run):
     proc, _ = subprocess_run
     for line in proc.stderr.strip().splitlines():
         assert line.startswith("chddp: "), f"stderr line not from chddp: {line!r}"
+
+
+def test_bench_pipeline_takes_problems_after_options(capsys):
+    rc, out, err = _cli(["bench", "pipeline", "--runs", "1", "--json", MAZE], capsys)
+    assert rc == 0, err
+    (row,) = json.loads(out)
+    assert row["problem"] == "integrator_maze" and row["success"] is True
+
+
+def test_unknown_argument_is_one_line_exit_2(capsys):
+    rc, _, err = _cli(["solve", MAZE, "--colour", "red"], capsys)
+    assert rc == 2 and "--colour" in _one_stderr_line(err)

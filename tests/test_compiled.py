@@ -361,3 +361,13 @@ def test_concurrent_first_runs_share_one_empty_cache(tmp_path):
     assert not any("damaged" in o[1] or "Traceback" in o[1] for o in outs)
     (lib,) = _libs(cache)
     assert compiled._intact(lib) and _leftovers(cache) == []
+
+
+def test_writable_folder_falls_back_when_the_cache_is_unusable(fresh, monkeypatch, tmp_path):
+    assert compiled.writable_folder("iris") == compiled.cache_dir() / "iris"
+    (tmp_path / "file").write_text("")
+    monkeypatch.setenv("CHDDP_CACHE", str(tmp_path / "file" / "cache"))
+    folder = compiled.writable_folder("iris")  # the CLI's IRIS cache and crash logs go here
+    assert folder is not None and folder.is_dir() and folder.parent == compiled._fallback[0]
+    monkeypatch.setattr(compiled, "_fallback", [None])
+    assert compiled.writable_folder("logs") is None
