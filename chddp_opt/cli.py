@@ -253,6 +253,7 @@ def _write_outputs(out: Path, problem, result, args) -> None:
     mode = _new_file_mode()
     try:
         out.mkdir(parents=True, exist_ok=True)
+        _sweep_staging(out)
         staging = Path(tempfile.mkdtemp(dir=out, prefix=".chddp-tmp-"))
     except OSError as e:
         raise _BadOutput(f"cannot write to {out}: {e.strerror or e}") from None
@@ -288,6 +289,21 @@ def _write_outputs(out: Path, problem, result, args) -> None:
         raise _BadOutput(f"cannot write{where}: {e.strerror or e}") from None
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+STALE_STAGING_SECONDS = 3600.0
+
+
+def _sweep_staging(out: Path) -> None:
+    """Remove staging folders of runs killed outright (SIGKILL, power loss) over an hour ago."""
+    import time
+
+    for p in out.glob(".chddp-tmp-*"):
+        try:
+            if p.is_dir() and time.time() - p.stat().st_mtime > STALE_STAGING_SECONDS:
+                shutil.rmtree(p, ignore_errors=True)
+        except OSError:
+            pass
 
 
 def _plot(problem, result, path: Path) -> None:

@@ -591,3 +591,17 @@ def test_bench_pipeline_takes_problems_after_options(capsys):
 def test_unknown_argument_is_one_line_exit_2(capsys):
     rc, _, err = _cli(["solve", MAZE, "--colour", "red"], capsys)
     assert rc == 2 and "--colour" in _one_stderr_line(err)
+
+
+def test_staging_folders_of_killed_runs_are_swept(tmp_path, capsys):
+    out = tmp_path / "o"
+    dead, live = out / ".chddp-tmp-dead", out / ".chddp-tmp-live"
+    for d in (dead, live):
+        d.mkdir(parents=True)
+        (d / ".solution.gif.x").write_bytes(b"")
+    past = __import__("time").time() - 2 * cli.STALE_STAGING_SECONDS
+    os.utime(dead, (past, past))
+    rc, _, err = _cli(["solve", MAZE, "--out", out, "--quiet"], capsys)
+    assert rc == 0, err
+    assert not dead.exists() and live.exists()  # a concurrent run may still be writing there
+    assert (out / "result.json").is_file()
