@@ -18,7 +18,7 @@ from chddp_opt.baselines import miqp
 from chddp_opt.baselines.scip import solve_with_scip, to_scip
 from chddp_opt.evaluation import score
 from chddp_opt.objective import ObjectiveWeights, evaluate
-from chddp_opt.pipeline import SolveOptions
+from chddp_opt.pipeline import SolveOptions, failure_result
 from chddp_opt.pipeline import solve as chddp_solve
 from chddp_opt.problem import parse_problem
 from chddp_opt.regions import RegionSet, segment_regions
@@ -165,24 +165,45 @@ def test_objective_is_the_evaluate_objective_and_a_mismatch_is_caught(small, chd
 
 
 def test_chddp_is_never_below_the_proven_optimum(small, chddp_small):
-    """Same dynamics, objective and the regions CHDDP's trajectory lies in: CHDDP's cost >= the
-    MIQP's proven bound, and within 10 % of the optimum."""
+    """Same dynamics, objective and regions that CHDDP's trajectory lies in (its own, plus
+    separating regions around any step outside them): CHDDP's cost >= the MIQP's proven bound,
+    and within 10 % of the optimum."""
     r = chddp_small
     assert r.success
-    system = small.make_system()
+    system, env = small.make_system(), small.environment()
+    regions, note = miqp.regions_holding(r, system, env)
+    assert regions is not None, note
     verts = np.stack([system.footprint_world(x) for x in r.xs])
-    assert np.all(segment_regions(r.regions.vertex_membership(verts)) >= 0), "CHDDP left its regions"
-    assert miqp.chddp_in_regions(r, system)
+    assert np.all(segment_regions(regions.vertex_membership(verts)) >= 0), "CHDDP is not in the MIQP's regions"
     res = miqp.solve(small, SolveOptions(), time_limit=120,
-                     miqp_options=miqp.MIQPOptions(regions=r.regions, mip_gap=1e-5))
+                     miqp_options=miqp.MIQPOptions(regions=regions, mip_gap=1e-5))
     d = res.stages["miqp"].details
     assert res.stages["miqp"].status is StageStatus.SOLVED
     # SCIP stops at its own 1e-5 gap; the polished (exact) incumbent's gap is within its tolerances
     assert math.isfinite(d["bound"]) and d["gap"] <= 1e-4
-    # tolerance: the MIQP shrinks regions by 1e-6 m and SCIP's bound is valid to ~1e-6 relative
+    # tolerance: SCIP's bound is valid to its cone tolerances (~1e-6 relative)
     assert r.cost >= d["bound"] * (1 - 1e-5)
     assert res.cost <= r.cost * (1 + 1e-5)  # the optimum is not worse than CHDDP either
     assert r.cost <= 1.10 * d["bound"]
+
+
+def test_regions_holding_adds_separating_regions_for_steps_outside():
+    """A point trajectory crossing the gap between two disjoint regions (knot x = 0.3 in
+    neither): the comparison regions get one separating region for each of the two steps that
+    touch that knot, and the trajectory then lies in them."""
+    p = parse_problem(dict(BASE, name="two_boxes", system_params=dict(modes=4), horizon=4,
+                           workspace=[[0, 0], [1, 1]], start=[0.1, 0.5], goal=[0.5, 0.5]))
+    regions = RegionSet(_box_regions(0, 0, 0.25, 1).A + _box_regions(0.35, 0, 1, 1).A,
+                        _box_regions(0, 0, 0.25, 1).b + _box_regions(0.35, 0, 1, 1).b, 1.0, 0.0, 0.0)
+    system = p.make_system()
+    us, modes = np.full((4, 1), 1.0), np.zeros(4, int)
+    sc = score(system, p.environment(), p.start, p.goal, p.goal_tolerance, us, modes)
+    fake = dataclasses.replace(failure_result(p, system, "chddp", 0, {}, SolveStatus.SOLVED, ""),
+                               xs=sc.xs, us=us, modes=modes, regions=regions)
+    assert not miqp.chddp_in_regions(fake, system)
+    got, note = miqp.regions_holding(fake, system, p.environment())
+    assert got is not None and len(got) == 4 and "2 separating" in note
+    assert miqp.chddp_in_regions(fake, system, got)
 
 
 @pytest.mark.parametrize("formulation", miqp.FORMULATIONS)
@@ -317,7 +338,7 @@ def test_nonlinear_system_is_linearised_and_both_costs_reported(tmp_path):
 def test_chddp_within_ten_percent_on_the_benchmark_problems():
     for name, p in miqp.benchmark_problems().items():
         for row in miqp.compare_with_chddp(p, ("bigm",), gap=1e-3, time_limit=300):
-            if not row["chddp_in_regions"] or row["chddp_status"] != "solved":
+            if "bound" not in row or row["chddp_status"] != "solved":
                 continue
             assert row["chddp_cost"] >= row["bound"] * (1 - 1e-5), row
             assert row["chddp_cost"] <= 1.10 * row["incumbent"], row

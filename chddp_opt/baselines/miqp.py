@@ -966,7 +966,8 @@ def solve(problem: Problem, options=None, time_limit: float | None = None, *,
 # --------------------------------------------------------------------------- cross-check study
 def benchmark_problems() -> dict:
     """Small ``hybrid_integrator`` problems (8 modes, T <= 25) for the CHDDP-vs-MIQP study:
-    hand-made one- and two-obstacle problems and random ones (``random_problem``)."""
+    hand-made one- and two-obstacle problems and random ones (``random_problem`` on a 5 m
+    workspace, dt 0.25, 2 or 4 obstacles)."""
     from ..problem import parse_problem, random_problem
 
     base = dict(system="hybrid_integrator", system_params=dict(modes=8, max_speed=1.0), dt=0.1)
@@ -977,49 +978,116 @@ def benchmark_problems() -> dict:
         "one_obstacle_T20": parse_problem(dict(base, name="one_obstacle_T20", horizon=20, workspace=[[0, 0], [2, 2]],
                                                start=[0.2, 1.0], goal=[1.8, 1.0],
                                                obstacles=[[[0.8, 0.7], [1.2, 0.7], [1.2, 1.3], [0.8, 1.3]]])),
-        "two_obstacles_T25": parse_problem(dict(base, name="two_obstacles_T25", horizon=25,
+        "two_obstacles_T25": parse_problem(dict(base, name="two_obstacles_T25", horizon=25, dt=0.12,
                                                 workspace=[[0, 0], [2.2, 2.0]], start=[0.2, 0.3], goal=[2.0, 1.7],
                                                 obstacles=[[[0.5, 0.6], [0.9, 0.6], [0.9, 1.0], [0.5, 1.0]],
                                                            [[1.2, 0.9], [1.6, 0.9], [1.6, 1.4], [1.2, 1.4]]])),
     }
-    for seed in range(3):
-        p = random_problem(seed, "hybrid_integrator", n_obstacles=2, size=5.0, dt=0.25, horizon=25)
-        out[p.name] = p
+    for seed, k in ((0, 2), (1, 2), (2, 2), (10, 4), (11, 4)):
+        p = random_problem(seed, "hybrid_integrator", n_obstacles=k, size=5.0, dt=0.25, horizon=25)
+        out[f"{p.name}_{k}obs"] = replace(p, name=f"{p.name}_{k}obs")
     return out
 
 
-def chddp_in_regions(result: Result, system: HybridSystem) -> bool:
+def chddp_in_regions(result: Result, system: HybridSystem, regions: RegionSet | None = None) -> bool:
     """True when every step of a CHDDP result has both knots (all footprint vertices) in one of
-    ``result.regions``, i.e. the trajectory is feasible for the MIQP on those regions (up to the
-    MIQP's region margin)."""
+    ``regions`` (default ``result.regions``), i.e. the trajectory is feasible for the MIQP on them."""
+    regions = result.regions if regions is None else regions
     verts = np.stack([system.footprint_world(x) for x in result.xs])
-    return bool(np.all(segment_regions(result.regions.vertex_membership(verts)) >= 0))
+    return bool(np.all(segment_regions(regions.vertex_membership(verts)) >= 0))
+
+
+def regions_holding(result: Result, system: HybridSystem, env: Environment) -> tuple[RegionSet | None, str]:
+    """The regions to compare a CHDDP result against: ``result.regions`` when its trajectory lies
+    in them (a stage-2 result), else those regions plus separating regions around the steps that
+    leave them (a stage-1 result, which is not constrained to the regions), so that CHDDP's
+    trajectory is feasible for the MIQP. Returns (regions or None when CHDDP's trajectory
+    collides, a note)."""
+    from ..regions import separating_region
+
+    if chddp_in_regions(result, system):
+        return result.regions, "CHDDP's regions"
+    verts = np.stack([system.footprint_world(x) for x in result.xs])
+    seg = segment_regions(result.regions.vertex_membership(verts))
+    # one separating region per uncovered step (regions.patch_regions needs polygon hulls, which a
+    # point robot's two knots do not make)
+    new_A, new_b = [], []
+    for t in np.flatnonzero(seg < 0):
+        reg = separating_region(env, shapely.MultiPoint(verts[t:t + 2].reshape(-1, 2)).convex_hull)
+        if reg is None:
+            return None, "CHDDP's trajectory lies in no set of free regions"
+        new_A.append(reg[0])
+        new_b.append(reg[1])
+    patched = result.regions.extended(new_A, new_b)
+    if not chddp_in_regions(result, system, patched):
+        return None, "CHDDP's trajectory lies in no set of free regions"
+    return patched, f"CHDDP's regions + {len(new_A)} separating region(s) around its steps"
 
 
 def compare_with_chddp(problem: Problem, formulations=("bigm",), gap: float = 1e-4, time_limit: float = 120.0,
                        options=None) -> list[dict]:
-    """Run CHDDP, then the MIQP on the regions CHDDP's result used, per formulation; one row each:
-    MIQP incumbent / bound / gap / seconds, CHDDP cost / seconds, whether CHDDP's trajectory
-    lies in the regions, and CHDDP cost over the MIQP bound."""
+    """Run CHDDP, then the MIQP on regions that CHDDP's trajectory lies in (:func:`regions_holding`),
+    per formulation; one row each: MIQP incumbent / bound / gap / seconds, CHDDP cost / seconds,
+    the regions used, and CHDDP cost over the MIQP bound and incumbent."""
     from ..pipeline import SolveOptions
     from ..pipeline import solve as chddp_solve
 
     options = options or SolveOptions()
-    system = problem.make_system()
+    system, env = problem.make_system(), problem.environment()
     t = time.perf_counter()
     r = chddp_solve(problem, options)
     t_chddp = time.perf_counter() - t
-    inside = chddp_in_regions(r, system) if len(r.us) else False
+    regions, note = regions_holding(r, system, env) if len(r.us) else (None, "CHDDP returned no trajectory")
     rows = []
     for f in formulations:
-        m = solve(problem, options, time_limit, miqp_options=MIQPOptions(formulation=f, regions=r.regions, mip_gap=gap))
-        d = m.stages["miqp"].details
-        rows.append(dict(problem=problem.name, T=len(r.us) or problem.horizon, formulation=f, regions=len(r.regions),
-                         miqp_cost=m.cost, incumbent=d.get("incumbent"), bound=d.get("bound"), gap=d.get("gap"),
-                         miqp_seconds=d.get("solve_seconds"), miqp_status=d.get("solver_status"), nodes=d.get("nodes"),
-                         chddp_cost=r.cost, chddp_status=r.status.value, chddp_seconds=t_chddp,
-                         chddp_in_regions=inside, ratio=r.cost / d["bound"] if d.get("bound") else math.nan))
+        row = dict(problem=problem.name, T=len(r.us) or problem.horizon, formulation=f, chddp_cost=r.cost,
+                   chddp_status=r.status.value, chddp_seconds=t_chddp, regions_note=note,
+                   regions=0 if regions is None else len(regions))
+        if regions is not None:
+            m = solve(problem, options, time_limit, miqp_options=MIQPOptions(formulation=f, regions=regions, mip_gap=gap))
+            d = m.stages["miqp"].details
+            row.update(miqp_cost=m.cost, incumbent=d.get("incumbent", math.nan), bound=d.get("bound", math.nan),
+                       gap=d.get("gap", math.nan), miqp_seconds=d.get("solve_seconds", math.nan),
+                       miqp_status=d.get("solver_status"), nodes=d.get("nodes"))
+            row["ratio_bound"] = r.cost / row["bound"] if row["bound"] else math.nan
+            row["ratio_incumbent"] = r.cost / row["incumbent"] if row["incumbent"] else math.nan
+        rows.append(row)
     return rows
+
+
+def formulation_study(problem: Problem, variants: dict, gap: float = 0.01, seeds=(0, 1, 2),
+                      time_limit: float = 300.0, options=None) -> list[dict]:
+    """Time to a proven ``gap`` per formulation variant ({label: MIQPOptions overrides}) on the
+    regions CHDDP's trajectory lies in, for several SCIP seeds (SCIP's run time varies a lot with
+    its seed). Rows: label, seed, seconds, nodes, incumbent, bound, gap, status."""
+    from ..pipeline import SolveOptions
+    from ..pipeline import solve as chddp_solve
+
+    options = options or SolveOptions()
+    r = chddp_solve(problem, options)
+    regions, _ = regions_holding(r, problem.make_system(), problem.environment())
+    rows = []
+    for label, kw in variants.items():
+        for sd in seeds:
+            mo = MIQPOptions(**{**dict(regions=regions, mip_gap=gap, seed=sd), **kw})
+            d = solve(problem, options, time_limit, miqp_options=mo).stages["miqp"].details
+            rows.append(dict(label=label, seed=sd, seconds=d["solve_seconds"], nodes=d["nodes"], incumbent=d["incumbent"],
+                             bound=d["bound"], root_bound=d["root_bound"], gap=d["gap"], status=d["solver_status"],
+                             variables=d["variables"], binaries=d["binaries"], rows=d["constraint_rows"]))
+    return rows
+
+
+FORMULATION_VARIANTS = {
+    "bigm": dict(formulation="bigm"),
+    "bigm-noadjacency": dict(formulation="bigm", adjacency=False),
+    "bigm-notangents": dict(formulation="bigm", tangent_cuts=0),
+    "bigm-scipdefaults": dict(formulation="bigm", scip_params={  # SCIP's own mpec and aggregation
+        "heuristics/mpec/freq": 50, "separating/aggregation/freq": 10}),
+    "hull": dict(formulation="hull"),
+    "hull-nostepcuts": dict(formulation="hull", step_cuts=False),
+    "gcs": dict(formulation="gcs"),
+    "gcs-nostepcuts": dict(formulation="gcs", step_cuts=False),
+}
 
 
 def _main(argv=None) -> int:
@@ -1035,6 +1103,11 @@ def _main(argv=None) -> int:
     ap.add_argument("--time-limit", type=float, default=120.0)
     ap.add_argument("--formulations", default="bigm")
     ap.add_argument("--cache-dir", default=None)
+    ap.add_argument("--formulation-study", action="store_true",
+                    help="time to --gap per formulation variant (SCIP seeds --seeds) on each problem")
+    ap.add_argument("--variants", default=",".join(FORMULATION_VARIANTS),
+                    help=f"formulation variants for --formulation-study, from {', '.join(FORMULATION_VARIANTS)}")
+    ap.add_argument("--seeds", type=int, default=3, help="SCIP seeds per variant in --formulation-study")
     args = ap.parse_args(argv)
     probs = benchmark_problems()
     names = args.problems or list(probs)
@@ -1043,13 +1116,33 @@ def _main(argv=None) -> int:
         print(f"unknown problem(s) {unknown}; choose from {list(probs)}")
         return 2
     opts = SolveOptions(cache_dir=args.cache_dir)
+    if args.formulation_study:
+        print("problem | formulation | SCIP seed | seconds | nodes | root bound | bound | incumbent | gap | status | "
+              "variables / binaries / rows")
+        bad = [v for v in args.variants.split(",") if v not in FORMULATION_VARIANTS]
+        if bad:
+            print(f"unknown variant(s) {bad}; choose from {list(FORMULATION_VARIANTS)}")
+            return 2
+        variants = {v: FORMULATION_VARIANTS[v] for v in args.variants.split(",")}
+        for name in names:
+            for row in formulation_study(probs[name], variants, args.gap, seeds=tuple(range(args.seeds)),
+                                         time_limit=args.time_limit, options=opts):
+                print(f"{name} | {row['label']} | {row['seed']} | {row['seconds']:.1f} | {row['nodes']} | "
+                      f"{row['root_bound']:.4f} | {row['bound']:.4f} | {row['incumbent']:.4f} | {row['gap']:.2e} | "
+                      f"{row['status']} | {row['variables']} / {row['binaries']} / {row['rows']}", flush=True)
+        return 0
     print("problem | T | formulation | regions | MIQP incumbent | bound | gap | MIQP s | CHDDP cost | CHDDP s | "
-          "CHDDP in regions | CHDDP / bound")
+          "CHDDP / bound | CHDDP / incumbent | regions used")
     for name in names:
         for row in compare_with_chddp(probs[name], tuple(args.formulations.split(",")), args.gap, args.time_limit, opts):
+            if "bound" not in row:
+                print(f"{row['problem']} | {row['T']} | {row['formulation']} | - | - | - | - | - | {row['chddp_cost']:.6f} | "
+                      f"{row['chddp_seconds']:.1f} | - | - | {row['regions_note']}", flush=True)
+                continue
             print(f"{row['problem']} | {row['T']} | {row['formulation']} | {row['regions']} | {row['incumbent']:.6f} | "
                   f"{row['bound']:.6f} | {row['gap']:.2e} | {row['miqp_seconds']:.1f} | {row['chddp_cost']:.6f} | "
-                  f"{row['chddp_seconds']:.1f} | {row['chddp_in_regions']} | {row['ratio']:.4f}", flush=True)
+                  f"{row['chddp_seconds']:.1f} | {row['ratio_bound']:.4f} | {row['ratio_incumbent']:.4f} | "
+                  f"{row['regions_note']}", flush=True)
     return 0
 
 
