@@ -157,6 +157,29 @@ def speed(horizons=(100, 200, 400, 1000, 2000), repeats: int = 15,
     return rows
 
 
+def kernel_sizes(systems=None) -> list[tuple[int, int]]:
+    """(n, m) of the DDP solves the pipeline makes for each registered system (default: all):
+    stage 1 with the relaxed modes (m = controls + modes), stage 2 with the controls alone."""
+    from .systems import available_systems
+
+    sizes = set()
+    for name in systems or available_systems():
+        s = make_system(name)
+        sizes.add((s.n, s.m))
+        if s.n_modes > 1:
+            sizes.add((s.n, s.m + s.n_modes))
+    return sorted(sizes)
+
+
+def warm_up(systems=None) -> dict:
+    """Compile the numba kernels of every DDP size the pipeline uses for ``systems`` (default:
+    all registered), ahead of the first solve (``make install`` can run it); seconds per size.
+    Later processes load them from numba's on-disk cache."""
+    from .ddp import warm_up as warm
+
+    return {f"{n}x{m}": round(t, 3) for (n, m), t in warm(kernel_sizes(systems)).items()}
+
+
 def hddp_speed(T: int = 200, repeats: int = 5) -> dict:
     """Stage-1 time per DDP iteration on box pushing (goal behind the box, rotated 90 degrees)."""
     from .stage1 import reference_states, solve_stage1

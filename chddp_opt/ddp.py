@@ -428,8 +428,6 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter) -> int:
                   np.empty(m, np.int64), max_iter)
 
 
-
-
 def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
     """Compile (or load from numba's on-disk cache) the backward-pass kernels for each state and
     DDP control size (n, m) in ``sizes``, and the QP, rollout and derivative kernels, without
