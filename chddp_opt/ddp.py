@@ -596,6 +596,16 @@ class DDPResult:
     def cost_terms(self) -> dict:
         return self._terms_fn() if self._terms_fn is not None else {}
 
+    def __getstate__(self) -> dict:
+        # pickling (batch studies across processes) makes the lazy parts and drops the closures
+        state = dict(self.__dict__)
+        state["_gains"], state["cost_terms"] = self._gains, self.cost_terms
+        state["_gains_fn"] = state["_terms_fn"] = None
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+
     def policy(self, t: int, x: np.ndarray) -> np.ndarray:
         """Feedback control at knot t: w_t + K_t (x - x_t), clamped by the caller's bounds."""
         if self.K is None:

@@ -358,3 +358,15 @@ def test_warm_up_compiles_exactly_what_a_solve_uses():
     assert res.K is not None and np.any(~res.free)
     for k in kernels:
         assert set(k.signatures) == before[k], f"{k.__name__} compiled a new signature"
+
+
+def test_result_pickles_with_its_gains():
+    """Results cross process boundaries (batch studies): pickling makes the lazy gains and terms."""
+    import pickle
+
+    _, ocp = unicycle_ocp(30, bound=0.4)
+    res = solve_ddp(ocp, np.zeros((30, 2)), DDPOptions(stop="expected"))
+    back = pickle.loads(pickle.dumps(res))
+    np.testing.assert_array_equal(back.K, res.K)
+    np.testing.assert_array_equal(back.ws, res.ws)
+    assert back.cost_terms == res.cost_terms and back.status is res.status
