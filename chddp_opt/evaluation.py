@@ -45,8 +45,10 @@ def shortest_segment(modes: np.ndarray) -> int:
 class Score:
     """The independent verdict on controls us (T, m) under modes (T,).
 
-    xs: (T+1, n) re-simulated states; cost: original objective; cost_terms: its named terms;
-    goal_error (n,); reached_goal: every entry within tolerance; collision: exact check.
+    xs: (T+1, n) re-simulated states; cost: original objective; cost_terms: its named terms
+    plus ``switching`` (switch cost x mode switches: reported, not part of ``cost``, so that
+    costs compare with today's and across methods); goal_error (n,); reached_goal: every entry
+    within tolerance; collision: exact check.
     """
 
     xs: np.ndarray
@@ -62,12 +64,15 @@ class Score:
 
 
 def score(system: HybridSystem, env: Environment, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray,
-          us: np.ndarray, modes: np.ndarray, weights: ObjectiveWeights = ObjectiveWeights()) -> Score:
-    """Re-simulate, evaluate the objective, the goal error and the exact collision check."""
+          us: np.ndarray, modes: np.ndarray, weights: ObjectiveWeights = ObjectiveWeights(),
+          switch_cost: float = 0.0) -> Score:
+    """Re-simulate, evaluate the objective, the goal error and the exact collision check;
+    switch_cost: the problem's cost per mode switch (its term is reported beside the cost)."""
     us = np.asarray(us, float).reshape(-1, system.m)
     modes = np.asarray(modes, int)
     xs = system.rollout(x0, us, modes)
     cost, terms = evaluate(system, x0, goal, tol, us, modes, weights)
+    terms = dict(terms, switching=float(switch_cost) * mode_switches(modes))
     err = goal_error(system, xs[-1], goal)
     report = check_trajectory(env, system.footprint, system.config(xs))
     return Score(xs=xs, cost=cost, cost_terms=terms, goal_error=err,

@@ -37,13 +37,26 @@ __all__ = ["SolveOptions", "HorizonOptions", "Candidate", "Context", "solve", "s
 class HorizonOptions:
     """How the horizon is chosen when the problem gives none.
 
+    T minimises the objective plus a time cost: the stage-1 trajectory's original objective
+    (plain HDDP on the shortest seed, collision-unaware, as in the stage-1 portfolio) plus
+    ``time_cost`` per step, over the horizons
+    ``factors x T0``, where T0 = seed length / (speed_fraction x fastest sampled speed) / dt.
+    The other seeds get the chosen T scaled by their length.
+
     Attributes:
-        speed_fraction: T = seed length / (speed_fraction * fastest sampled speed) / dt, in (0, 1].
+        speed_fraction: sets T0, in (0, 1].
+        time_cost: objective units per step of duration; None: speed_fraction^2, the control
+            cost of one step at speed_fraction of full effort (for systems whose effort falls
+            as 1/T, such as box pushing, T0 is then about optimal; fixed-speed systems such as
+            ``dubins_gears`` get the short horizon they need instead of burning time).
+        factors: horizons tried, as multiples of T0 (one entry: the fixed rule T0 x factor).
         min_steps, max_steps: T is clipped to [min_steps, max_steps].
         samples: random controls sampled to estimate the fastest speed.
     """
 
     speed_fraction: float = 0.6
+    time_cost: float | None = None
+    factors: tuple[float, ...] = (0.6, 0.75, 0.9, 1.1, 1.35)
     min_steps: int = 20
     max_steps: int = 2000
     samples: int = 64
@@ -53,6 +66,14 @@ class HorizonOptions:
             raise ValueError(f"speed_fraction: must be in (0, 1], got {self.speed_fraction}")
         if not 1 <= self.min_steps <= self.max_steps:
             raise ValueError("min_steps, max_steps: need 1 <= min_steps <= max_steps")
+        if not self.factors or any(not f > 0 for f in self.factors):
+            raise ValueError("factors: need positive multiples of T0")
+        if self.time_cost is not None and not self.time_cost >= 0:
+            raise ValueError(f"time_cost: must be >= 0, got {self.time_cost}")
+
+    @property
+    def step_cost(self) -> float:
+        return self.speed_fraction ** 2 if self.time_cost is None else float(self.time_cost)
 
 
 @dataclass(frozen=True)
@@ -73,13 +94,13 @@ class SolveOptions:
             the problem does not fix it), until one succeeds.
         modes_min_lengths: the mode-sequence search after stage 2 tries merging every run of one
             mode shorter than each of these lengths (knots), in turn (empty: no search).
-        switch_weights, single_mode_starts, stage2_runs: the stage-1 portfolio per seed path.
-            Stage 1 runs as plain HDDP and, when switching costs something, once per weight of
-            its switching (total-variation) term (in units of the problem's switch cost, see
-            ``Stage1Options.switch_weight``), from uniform modes and from each single mode.
-            The distinct mode sequences are ranked by the original objective of their stage-1
-            trajectory plus the switching cost; stage 2 runs on each seed's best and on the
-            ``stage2_extra`` next best over all seeds.
+        switch_weights, single_mode_starts, stage2_runs: the stage-1 portfolio. On the shortest
+            seed stage 1 runs as plain HDDP and once per weight of its switching (total-variation)
+            term (``Stage1Options.switch_weight``) from uniform modes and from each single mode;
+            on the other seeds plain and with the start that won on the shortest. Of the distinct
+            mode sequences, up to ``stage2_runs`` non-dominated in (stage-1 objective, switches)
+            go through stage 2. None of this depends on the switch cost: only the final choice
+            (objective plus switching cost) does, so a larger cost never gives more switches.
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
@@ -97,9 +118,9 @@ class SolveOptions:
     multi_start: bool = True
     multi_start_factor: float = 1.6
     modes_min_lengths: tuple[int, ...] = (3, 10, 25)
-    switch_weights: tuple[float, ...] = (1.0,)
+    switch_weights: tuple[float, ...] = (1.0, 9.0)
     single_mode_starts: bool = True
-    stage2_extra: int = 1
+    stage2_runs: int = 3
     weights: ObjectiveWeights = ObjectiveWeights()
     stage1: Stage1Options = Stage1Options()
     stage2: Stage2Options = Stage2Options()
@@ -140,7 +161,8 @@ class Context:
 
     def score(self, us: np.ndarray, modes: np.ndarray) -> Score:
         p = self.problem
-        return score(self.system, self.env, self.x0, p.goal, p.goal_tolerance, us, modes, self.options.weights)
+        return score(self.system, self.env, self.x0, p.goal, p.goal_tolerance, us, modes, self.options.weights,
+                     self.switch_cost)
 
 
 @dataclass(frozen=True)
@@ -220,17 +242,66 @@ def choose_horizon(system: HybridSystem, path_length: float, x0: np.ndarray, opt
     return int(np.clip(steps, options.min_steps, options.max_steps))
 
 
-def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
-                     ref: np.ndarray | None = None, us_init: np.ndarray | None = None
-                     ) -> tuple[np.ndarray, list[tuple[float, Stage1Result]]]:
-    """Stage 1 from several starts on one seed path with T steps; returns (ref, ranked) where
-    ranked lists (rank value, Stage1Result) for each distinct mode sequence, best first.
+def search_horizon(ctx: Context, seed_path: SeedPath) -> tuple[int, dict]:
+    """The horizon for a seed path when the problem gives none (see :class:`HorizonOptions`).
 
-    Starts: plain HDDP and, when switching costs something, HDDP with its switching term
-    (``options.switch_weights``) from uniform modes and from each single mode (when no p_init
-    is given). Rank value: the original objective of the stage-1 trajectory (collision-unaware)
-    plus the switching cost. p_init: (N_a,) or (T, N_a); ref: (T+1, n) (default: the seed
-    path resampled); us_init: (T, m).
+    Returns (T, {T: score}) with the score of every horizon tried.
+    """
+    system, problem, opts = ctx.system, ctx.problem, ctx.options
+    x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
+    h = opts.horizon
+    T0 = choose_horizon(system, seed_path.length, x0, h, opts.seed)
+    Ts = sorted({int(np.clip(round(f * T0), h.min_steps, h.max_steps)) for f in h.factors})
+    if len(Ts) == 1:
+        return Ts[0], {}
+    scores = {}
+    for T in Ts:
+        ref = reference_states(system, seed_path.points, x0, goal, T)
+        s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=0.0))
+        j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
+        scores[T] = j + h.step_cost * T
+    return min(scores, key=scores.get), scores
+
+
+def portfolio_starts(ctx: Context, p_init: np.ndarray | None = None) -> list[tuple[float, object]]:
+    """The stage-1 starts (switching weight, start) of the portfolio: plain HDDP and HDDP with
+    each of ``options.switch_weights`` from uniform modes and (when no p_init is given and
+    ``single_mode_starts``) from each single mode. start: "given", "uniform" or a mode index.
+
+    The set does not depend on the switch cost: what is explored is the same for every cost, and
+    only the final choice weighs switches (so a larger cost never gives more switches)."""
+    system, opts = ctx.system, ctx.options
+    first = "given" if p_init is not None else "uniform"
+    starts = [(0.0, first)]
+    if system.n_modes > 1:
+        for w in opts.switch_weights:
+            starts.append((w, first))
+            if p_init is None and opts.single_mode_starts:
+                starts += [(w, a) for a in range(system.n_modes)]
+    return starts
+
+
+@dataclass(frozen=True)
+class Stage1Entry:
+    """One stage-1 result of the portfolio: the original objective of its (collision-unaware)
+    trajectory, its mode switches, the result and the start (switching weight, start)."""
+
+    objective: float
+    switches: int
+    result: Stage1Result
+    start: tuple
+
+
+def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
+                     ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
+                     starts: list | None = None, work: dict | None = None
+                     ) -> tuple[np.ndarray, list[Stage1Entry]]:
+    """Stage 1 from several starts on one seed path with T steps; returns (ref, entries), one
+    entry per distinct mode sequence, lowest objective first.
+
+    starts: (switching weight, start) pairs (default :func:`portfolio_starts`). p_init: (N_a,) or
+    (T, N_a); ref: (T+1, n) (default: the seed path resampled); us_init: (T, m). work: stage-1
+    seconds are added to its "stage1" entry.
     """
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
@@ -238,38 +309,52 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
         ref = reference_states(system, seed_path.points, x0, goal, T)
     if p_init is not None:
         p_init = np.broadcast_to(np.asarray(p_init, float), (T, system.n_modes)).copy()
-    c_sw = ctx.switch_cost
-    starts = [(0.0, p_init)]
-    if c_sw > 0 and system.n_modes > 1:
-        for w in opts.switch_weights:
-            starts.append((w, p_init))
-            if p_init is None and opts.single_mode_starts:
-                starts += [(w, np.tile(np.eye(system.n_modes)[a], (T, 1))) for a in range(system.n_modes)]
-    ranked = []
-    for w, p0 in starts:
+    entries: list[Stage1Entry] = []
+    for w, start in starts or portfolio_starts(ctx, p_init):
+        p0 = p_init if start == "given" else None if start == "uniform" else \
+            np.tile(np.eye(system.n_modes)[start], (T, 1))
         s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
-                          p_init=p0, switch_cost=c_sw)
-        if any(np.array_equal(s1.modes, r[1].modes) for r in ranked):
+                          p_init=p0)
+        if work is not None:
+            work["stage1"] = work.get("stage1", 0.0) + s1.seconds
+        if any(np.array_equal(s1.modes, e.result.modes) for e in entries):
             continue  # the same mode sequence: stage 2 would repeat itself
         j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
-        ranked.append((j + c_sw * mode_switches(s1.modes), s1))
-    ranked.sort(key=lambda r: r[0])
-    return ref, ranked
+        entries.append(Stage1Entry(j, mode_switches(s1.modes), s1, (w, start)))
+    entries.sort(key=lambda e: (e.objective, e.switches))
+    return ref, entries
+
+
+def pareto_pick(entries: list[Stage1Entry], k: int) -> list[Stage1Entry]:
+    """Up to k entries from the non-dominated ones in (objective, switches): the lowest
+    objective, the fewest switches, then the rest of the front by objective."""
+    front = [e for e in entries
+             if not any((f.objective <= e.objective and f.switches <= e.switches)
+                        and (f.objective < e.objective or f.switches < e.switches) for f in entries)]
+    front.sort(key=lambda e: e.objective)
+    picked = front[:1] + sorted(front[1:], key=lambda e: e.switches)[:1]
+    picked += [e for e in front if e not in picked]
+    return picked[:max(1, k)]
 
 
 def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
-                    ref: np.ndarray | None = None, us_init: np.ndarray | None = None) -> Candidate:
-    """Stage 1 (its portfolio, :func:`stage1_portfolio`) then stage 2 on the best
-    ``1 + options.stage2_extra`` mode sequences of one seed path; the better is kept.
+                    ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
+                    starts: list | None = None, work: dict | None = None) -> tuple[Candidate, tuple]:
+    """Stage 1 (:func:`stage1_portfolio`) then stage 2 on up to ``options.stage2_runs`` of its
+    mode sequences (:func:`pareto_pick`); returns the candidate with the lowest objective plus
+    switching cost and the start that gave the lowest stage-1 objective.
 
-    Pure in ``ctx``: the result depends only on its arguments.
+    Pure in ``ctx``: the result depends only on its arguments. work: seconds spent in stage 1
+    and stage 2 are added to its "stage1" and "stage2" entries.
     """
-    ref, ranked = stage1_portfolio(ctx, seed_path, T, p_init, ref, us_init)
+    ref, entries = stage1_portfolio(ctx, seed_path, T, p_init, ref, us_init, starts, work)
     best = None
-    for _, s1 in ranked[:1 + ctx.options.stage2_extra]:
-        c = _finish(ctx, seed_path, T, s1, ref)
+    for e in pareto_pick(entries, ctx.options.stage2_runs):
+        c = _finish(ctx, seed_path, T, e.result, ref)
         best = c if best is None or _better(c, best, ctx.switch_cost) else best
-    return best
+        if work is not None:
+            work["stage2"] = work.get("stage2", 0.0) + c.stage2.record.seconds
+    return best, entries[0].start
 
 
 def _better(a: Candidate, b: Candidate, switch_cost: float) -> bool:
@@ -343,47 +428,42 @@ def _carry_controls(us: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndar
     return us
 
 
-def refine_modes(ctx: Context, cand: Candidate, lengths: tuple[int, ...] | None = None) -> Candidate:
-    """Local search over the mode sequence of a solved candidate, after stage 2.
+def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageRecord]:
+    """The mode-sequence search after stage 2, from a solved candidate.
 
-    For each minimum segment length L (``options.modes_min_lengths``), every constant-mode run
-    shorter than L is merged into a neighbour; the current trajectory is re-tracked with the new
-    modes (:func:`chddp_opt.stage1.track`) and stage 2 re-run from there. A change is kept only when
-    the result is a valid solution whose objective plus switching cost is lower. Returns the best
-    candidate found (``cand`` itself when nothing helped), with the search's record.
+    For each minimum segment length L in ``options.modes_min_lengths``, every constant-mode run
+    of the current plan shorter than L is merged into a neighbour, the current trajectory is
+    re-tracked with the new modes (:func:`chddp_opt.stage1.track`) and stage 2 re-run from there
+    (a colliding start is restored into the current trajectory's regions); a valid result becomes
+    the current plan. Returns the valid plans found (the caller keeps one only when objective
+    plus switching cost drops) and the search's record. Nothing here depends on the switch cost.
     """
     t0 = time.perf_counter()
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
-    c_sw = ctx.switch_cost
-    total = lambda c: c.cost + c_sw * mode_switches(c.modes)
-    best, tried, kept, iterations = cand, [], [], 0
-    switches0 = mode_switches(cand.modes)
-    for L in (opts.modes_min_lengths if lengths is None else lengths):
-        if not best.success:
-            break
-        modes = merge_short_segments(best.modes, L)
-        if np.array_equal(modes, best.modes):
+    current, plans, tried, iterations = cand, [], [], 0
+    for L in opts.modes_min_lengths:
+        modes = merge_short_segments(current.modes, L)
+        if np.array_equal(modes, current.modes):
             continue
-        us0 = _carry_controls(best.us, best.modes, modes)
-        _, us_t, tr = track(system, x0, goal, tol, best.xs, modes, us0, opts.stage1)
+        us0 = _carry_controls(current.us, current.modes, modes)
+        _, us_t, tr = track(system, x0, goal, tol, current.xs, modes, us0, opts.stage1)
         feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
-        s2 = solve_stage2(system, x0, goal, tol, modes, us_t, best.xs, feas, opts.stage2, opts.weights,
-                          guide=best.stage2.segment_regions)
+        s2 = solve_stage2(system, x0, goal, tol, modes, us_t, current.xs, feas, opts.stage2, opts.weights,
+                          guide=current.stage2.segment_regions)
         iterations += tr.iterations + s2.record.iterations
         tried.append(int(L))
         if s2.ddp is None:
             continue
-        c = replace(best, stage2=s2, us=s2.ddp.ws, modes=modes, score=ctx.score(s2.ddp.ws, modes),
-                    origin="stage 2")
-        if c.success and total(c) < total(best) - 1e-9 * abs(total(best)):
-            best = c
-            kept.append(int(L))
+        c = replace(current, stage2=s2, us=s2.ddp.ws, modes=modes, score=ctx.score(s2.ddp.ws, modes),
+                    origin="stage 2", note=f"{cand.note}; merged runs shorter than {L} knots".lstrip("; "))
+        if c.success:
+            plans.append(c)
+            current = c
     record = StageRecord(StageStatus.CONVERGED, iterations, time.perf_counter() - t0,
-                         details=dict(switch_cost=c_sw, tried=tried, kept=kept, switches_before=switches0,
-                                      switches_after=mode_switches(best.modes)))
-    note = best.note if not kept else f"{best.note}; merged runs shorter than {kept[-1]} knots".lstrip("; ")
-    return replace(best, modes_record=record, note=note)
+                         details=dict(tried=tried, valid=len(plans), switches_before=mode_switches(cand.modes),
+                                      switches=[mode_switches(c.modes) for c in plans]))
+    return plans, record
 
 
 def solve_from_trajectory(problem: Problem, xs: np.ndarray, us: np.ndarray, modes: np.ndarray,
@@ -406,18 +486,21 @@ def solve_from_trajectory(problem: Problem, xs: np.ndarray, us: np.ndarray, mode
     regions = compute_regions(env, 0.0, seed_points=densify(pts, options.densify_step),
                               coverage_target=options.coverage_target, max_regions=options.max_regions,
                               seed=options.seed, cache_dir=options.cache_dir)
-    timings = dict(regions=time.perf_counter() - t, seed=0.0)
+    timings = dict(regions=time.perf_counter() - t, seed=0.0, stage1=0.0, stage2=0.0)
     ctx = Context(problem, system, env, regions, options)
     if how == "stage1":
-        c = solve_candidate(ctx, sp, len(modes), p_init=np.eye(system.n_modes)[modes], ref=xs, us_init=us)
+        c, _ = solve_candidate(ctx, sp, len(modes), p_init=np.eye(system.n_modes)[modes], ref=xs, us_init=us,
+                               work=timings)
     else:
         c = solve_candidate_fixed_modes(ctx, sp, us, modes)
-    timings.update(stage1=c.stage1.record.seconds, stage2=c.stage2.record.seconds)
+        timings["stage2"] = c.stage2.record.seconds
+    candidates = [c]
     if options.modes_min_lengths and c.success:
-        c = refine_modes(ctx, c)
-        timings["modes"] = c.modes_record.seconds
+        plans, record = merge_search(ctx, c)
+        candidates += [replace(p, modes_record=record) for p in plans]
+        timings["modes"] = record.seconds
     timings["total"] = time.perf_counter() - t_start
-    return _result(problem, system, method, options.seed, [c], [sp], timings, ctx.switch_cost)
+    return _result(problem, system, method, options.seed, candidates, [sp], timings, ctx.switch_cost)
 
 
 def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
@@ -458,27 +541,25 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     timings["regions"] = time.perf_counter() - t
     ctx = Context(problem, system, env, regions, options)
 
-    def horizon(sp: SeedPath) -> int:
-        return problem.horizon or choose_horizon(system, sp.length, start, options.horizon, options.seed)
+    horizon_scores = {}
+    if problem.horizon is None:
+        t = time.perf_counter()
+        T_best, horizon_scores = search_horizon(ctx, seeds[0])
+        timings["horizon"] = time.perf_counter() - t
 
-    def finish(sp, T, s1, ref) -> Candidate:
-        c = _finish(ctx, sp, T, s1, ref)
-        timings["stage2"] += c.stage2.record.seconds
-        return c
+    def horizon(sp: SeedPath) -> int:
+        if problem.horizon is not None:
+            return problem.horizon
+        h = options.horizon
+        return int(np.clip(round(T_best * sp.length / max(seeds[0].length, 1e-9)), h.min_steps, h.max_steps))
 
     t = time.perf_counter()
-    portfolios = [(sp, horizon(sp)) for sp in seeds]
-    portfolios = [(sp, T, *stage1_portfolio(ctx, sp, T)) for sp, T in portfolios]
-    timings["stage1"] += time.perf_counter() - t
-    # stage 2 on each seed's best stage-1 result, then on the next best over all seeds
-    candidates = [finish(sp, T, ranked[0][1], ref) for sp, T, ref, ranked in portfolios]
-    pool = sorted(((ranked[k][0], i, k) for i, (_, _, _, ranked) in enumerate(portfolios)
-                   for k in range(1, len(ranked))), key=lambda r: r[0])
-    for _, i, k in pool[:options.stage2_extra]:
-        sp, T, ref, ranked = portfolios[i]
-        c = finish(sp, T, ranked[k][1], ref)
-        if _better(c, candidates[i], ctx.switch_cost):
-            candidates[i] = c
+    # the whole portfolio on the shortest seed; on the others plain HDDP and the start that gave
+    # the shortest seed its lowest stage-1 objective
+    first, won = solve_candidate(ctx, seeds[0], horizon(seeds[0]), work=timings)
+    others = [(0.0, "uniform")] + ([won] if won != (0.0, "uniform") else [])
+    candidates = [first] + [solve_candidate(ctx, sp, horizon(sp), starts=others, work=timings)[0]
+                            for sp in seeds[1:]]
     if not any(c.success for c in candidates) and options.multi_start:
         # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
         # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
@@ -489,26 +570,30 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         if problem.horizon is None:
             starts += [(int(options.multi_start_factor * T0), a) for a in [None] + singles]
         for T, a in starts:
-            t = time.perf_counter()
-            ref, ranked = stage1_portfolio(ctx, seeds[0], T, None if a is None else np.eye(system.n_modes)[a])
-            timings["stage1"] += time.perf_counter() - t
-            c = finish(seeds[0], T, ranked[0][1], ref)
+            c, _ = solve_candidate(ctx, seeds[0], T, None if a is None else np.eye(system.n_modes)[a],
+                                   starts=[(0.0, "uniform" if a is None else "given")], work=timings)
             how = f"multi-start T={T}" + ("" if a is None else f" from mode {a}")
             candidates.append(replace(c, note=f"{how}; {c.note}".rstrip("; ")))
             if c.success:
                 break
-    # the mode-sequence search on the best successful candidate
-    ok = [i for i, c in enumerate(candidates) if c.success]
+    # the mode-sequence search from the successful candidate with the lowest objective; its
+    # plans join the candidates, and the choice below weighs switches
+    ok = [c for c in candidates if c.success]
     if ok and options.modes_min_lengths:
-        i = min(ok, key=lambda i: candidates[i].cost + ctx.switch_cost * mode_switches(candidates[i].modes))
-        candidates[i] = refine_modes(ctx, candidates[i])
-        timings["modes"] = candidates[i].modes_record.seconds
+        plans, record = merge_search(ctx, min(ok, key=lambda c: c.cost))
+        candidates += [replace(c, modes_record=record) for c in plans]
+        timings["modes"] = record.seconds
     timings["total"] = time.perf_counter() - t_start
-    return _result(problem, system, "chddp", options.seed, candidates, seeds, timings, ctx.switch_cost)
+    extra = {}
+    if horizon_scores:
+        extra["horizon"] = StageRecord(StageStatus.CONVERGED, len(horizon_scores), timings["horizon"],
+                                       details=dict(chosen=T_best, scores={str(k): round(v, 6)
+                                                                          for k, v in horizon_scores.items()}))
+    return _result(problem, system, "chddp", options.seed, candidates, seeds, timings, ctx.switch_cost, extra)
 
 
 def _result(problem: Problem, system: HybridSystem, method: str, seed: int, candidates: list,
-            seeds: list, timings: dict, switch_cost: float = 0.0) -> Result:
+            seeds: list, timings: dict, switch_cost: float = 0.0, extra_stages: dict | None = None) -> Result:
     """The best candidate as a Result (successful ones first, by objective plus switching cost;
     then the least bad), all kept."""
     ok = [c for c in candidates if c.success]
@@ -527,7 +612,7 @@ def _result(problem: Problem, system: HybridSystem, method: str, seed: int, cand
                   cost_terms=best.cost_terms, reached_goal=best.reached_goal, goal_error=best.goal_error,
                   collision_free=best.collision.collision_free, min_clearance=best.collision.min_clearance,
                   horizon=len(best.us), dt=system.dt, timings=timings, xs=best.xs, us=best.us,
-                  modes=best.modes, stages=best.stages(), K=best.K, reason=reason,
+                  modes=best.modes, stages={**(extra_stages or {}), **best.stages()}, K=best.K, reason=reason,
                   candidates=tuple(candidates), regions=best.regions, seed_paths=tuple(seeds))
 
 

@@ -41,10 +41,11 @@ class Stage1Options:
         tracking_delta: pseudo-Huber width of the tracking cost (metres / radians).
         position_weight, angle_weight: tracking weights of pose positions and other state entries.
         control_weight: weight of the control term; goal_weight: terminal goal term.
-        switch_weight: stage-1 weight of a mode switch per unit of the problem's mode-switch cost
-            (stage 1's objective is about a tenth of the original one's scale: control 0.1, goal
-            10); the switching term is the total variation of p, smoothed with a pseudo-Huber of
-            width switch_delta.
+        switch_weight: weight of the switching term, in stage 1's objective units per full
+            switch (0: plain HDDP); the term is the total variation of p, smoothed with a
+            pseudo-Huber of width switch_delta. It regularises the relaxed problem towards
+            piecewise-constant modes (fewer, better-placed switches); the pipeline runs stage 1
+            with several weights and keeps what the original objective prefers.
         ddp: options of each inner DDP solve.
     """
 
@@ -167,12 +168,11 @@ def fill_idle_modes(system: HybridSystem, xs: np.ndarray, us: np.ndarray, modes:
 
 def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, ref: np.ndarray,
                  options: Stage1Options = Stage1Options(), us_init: np.ndarray | None = None,
-                 p_init: np.ndarray | None = None, switch_cost: float = 0.0) -> Stage1Result:
+                 p_init: np.ndarray | None = None) -> Stage1Result:
     """Run stage 1 (HDDP) tracking ``ref`` (T+1, n); returns the mode sequence and its trajectory.
 
     us_init (T, m), p_init (T, N_a): initial controls and relaxed modes (default: mid-box controls,
-    uniform p). switch_cost: the problem's cost per mode switch (stage 1 weighs it by
-    ``options.switch_weight``).
+    uniform p).
     """
     t0 = time.perf_counter()
     n, m, na = system.n, system.m, system.n_modes
@@ -184,7 +184,7 @@ def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     params = np.zeros((T, 2 * n + 2))
     params[:, :n] = ref[:-1]  # the running cost at knot t acts on x_t
     params[:, n:2 * n] = q
-    params[1:, 2 * n + 1] = options.switch_weight * switch_cost  # no previous mode at t = 0
+    params[1:, 2 * n + 1] = options.switch_weight  # no previous mode at t = 0
     lo_u, hi_u = np.max(system.lower, axis=0), np.min(system.upper, axis=0)  # bounds all modes share
     lower = np.tile(np.concatenate([lo_u, np.zeros(na)]), (T, 1))
     upper = np.tile(np.concatenate([hi_u, np.ones(na)]), (T, 1))

@@ -22,8 +22,9 @@ RANK = {
     "pipeline": 8,
     "baselines": 9,
     "plotting": 10,
-    "studies": 11, "bench": 11,
-    "cli": 12,
+    "bench": 11,
+    "studies": 12, "quality": 12, "compare": 12,
+    "cli": 13,
 }
 
 

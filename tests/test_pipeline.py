@@ -96,7 +96,9 @@ def _check_solution(problem: Problem, result) -> None:
     # the reported cost is the original objective of these controls
     cost, terms = evaluate(system, problem.start, problem.goal, problem.goal_tolerance, us, modes)
     assert result.cost == pytest.approx(cost, rel=1e-9, abs=1e-9)
-    assert set(result.cost_terms) == set(terms)
+    assert set(result.cost_terms) == set(terms) | {"switching"}
+    c_sw = problem.mode_switch_cost if problem.mode_switch_cost is not None else system.mode_switch_cost
+    assert result.cost_terms["switching"] == pytest.approx(c_sw * result.mode_switches)
 
 
 # ------------------------------------------------------------------------------------------
@@ -327,8 +329,8 @@ def test_candidates_solved_in_reverse_order_give_the_same_results(iris_cache):
     assert len(seeds) == 3
     regions = compute_regions(env, 0.0, seed_points=np.vstack([s.points for s in seeds]), seed=0)
     ctx = Context(problem, system, env, regions, options)
-    forward = [solve_candidate(ctx, sp, problem.horizon) for sp in seeds]
-    backward = [solve_candidate(ctx, sp, problem.horizon) for sp in reversed(seeds)][::-1]
+    forward = [solve_candidate(ctx, sp, problem.horizon)[0] for sp in seeds]
+    backward = [solve_candidate(ctx, sp, problem.horizon)[0] for sp in reversed(seeds)][::-1]
     assert any(len(c.regions) > len(regions) for c in forward)  # some candidate patched its regions
     assert len(ctx.regions) == len(regions)  # ... without touching the shared set
     for a, b in zip(forward, backward):

@@ -77,20 +77,27 @@ def test_fixed_mode_derivatives_match_finite_differences(name):
         _fd_check(model, x, u, p)
 
 
+def _relaxed_point(system, rng, c_st: float, c_sw: float):
+    """A random point of the stage-1 model: state z = (x, previous p) (x alone for one mode),
+    control w = (u, p), parameters r = (reference, tracking weights, C_ST, switching weight)."""
+    n, na = system.n, system.n_modes
+    x, u = _random_point(system, rng)
+    p = rng.dirichlet(np.ones(na))
+    p = np.where(np.abs(p - 1 / na) < 1e-3, p + 2e-3, p)  # away from the tent's peak
+    z = np.concatenate([x, rng.dirichlet(np.ones(na))]) if na > 1 else x
+    r = np.concatenate([rng.uniform(-1, 1, n), rng.uniform(0.1, 1, n), [c_st, c_sw]])
+    return z, np.concatenate([u, p]), r
+
+
 @pytest.mark.parametrize("name", available_systems())
 def test_relaxed_derivatives_match_finite_differences(name):
     system = make_system(name)
-    opts = Stage1Options()
-    model = relaxed_model(system, opts)
+    model = relaxed_model(system, Stage1Options())
     rng = np.random.default_rng(1)
-    n, na = system.n, system.n_modes
     for _ in range(3):
-        x, u = _random_point(system, rng)
-        p = rng.dirichlet(np.ones(na))
-        p = np.where(np.abs(p - 1 / na) < 1e-3, p + 2e-3, p)  # away from the tent's peak
-        r = np.concatenate([rng.uniform(-1, 1, n), np.ones(n), [0.5]])
+        z, w, r = _relaxed_point(system, rng, 0.5, 2.0)
         # the sparsity term is linearised by design: only first derivatives of l are exact
-        _fd_check(model, x, np.concatenate([u, p]), r, second=False)
+        _fd_check(model, z, w, r, second=False)
 
 
 def _fd_terminal(model, x, rT, h=1e-6):
@@ -110,30 +117,42 @@ def _fd_terminal(model, x, rT, h=1e-6):
     return lT
 
 
+def _region_around(system, x, rng, faces: int, slack: float) -> np.ndarray:
+    """Padded rows of a random convex region holding the footprint at x with at least ``slack``."""
+    V = np.asarray(system.footprint_world(x), float).reshape(-1, 2)  # (k, 2)
+    k = int(rng.integers(3, faces + 1))
+    ang = np.sort(rng.uniform(0, 2 * np.pi, k))
+    A = np.column_stack([np.cos(ang), np.sin(ang)])
+    b = np.max(V @ A.T, axis=0) + slack + rng.uniform(0, 0.5, k)
+    return RegionSet(A=(A,), b=(b,), coverage=1.0, seconds=0.0, inflation=0.0).padded(np.array([0]), faces)[0]
+
+
 @pytest.mark.parametrize("name", available_systems())
 def test_terminal_cost_derivatives_match_finite_differences(name):
     system = make_system(name)
     rng = np.random.default_rng(4)
-    n = system.n
-    for model in (fixed_mode_model(system), relaxed_model(system, Stage1Options()), stage2_model(system)):
-        for _ in range(3):
-            x, goal = rng.uniform(-2, 2, n), rng.uniform(-2, 2, n)
-            lT = _fd_terminal(model, x, np.concatenate([goal, rng.uniform(0.05, 0.5, n)]))
-            assert lT >= 0
+    n, na = system.n, system.n_modes
+    for _ in range(3):
+        x, goal = rng.uniform(-2, 2, n), rng.uniform(-2, 2, n)
+        tol = rng.uniform(0.05, 0.5, n)
+        assert _fd_terminal(fixed_mode_model(system), x, np.concatenate([goal, tol])) >= 0
+        z = np.concatenate([x, rng.dirichlet(np.ones(na))]) if na > 1 else x
+        assert _fd_terminal(relaxed_model(system, Stage1Options()), z, np.concatenate([goal, tol])) >= 0
+        # stage 2: the goal term plus the barrier of the last segment's region (mu > 0)
+        rT = np.concatenate([goal, tol, _region_around(system, x, rng, 8, 0.05), [0.3]])
+        _fd_terminal(stage2_model(system, faces=8), x, rT)
 
 
 @pytest.mark.parametrize("name", available_systems())
 def test_relaxed_second_derivatives_without_sparsity(name):
-    """With C_ST = 0 the relaxed model's Hessians (tracking + control) are exact."""
+    """With C_ST = 0 the stage-1 model's Hessians (tracking, control and the smoothed
+    total-variation switching term) are exact."""
     system = make_system(name)
     model = relaxed_model(system, Stage1Options())
     rng = np.random.default_rng(5)
-    n, na = system.n, system.n_modes
     for _ in range(3):
-        x, u = _random_point(system, rng)
-        p = rng.dirichlet(np.ones(na))
-        r = np.concatenate([rng.uniform(-1, 1, n), rng.uniform(0.1, 1, n), [0.0]])
-        _fd_check(model, x, np.concatenate([u, p]), r, second=True)
+        z, w, r = _relaxed_point(system, rng, 0.0, 3.0)
+        _fd_check(model, z, w, r, second=True)
 
 
 def _random_regions(rng, faces: int) -> np.ndarray:
@@ -151,21 +170,30 @@ def _random_regions(rng, faces: int) -> np.ndarray:
 
 
 @pytest.mark.parametrize("name", available_systems())
-def test_stage2_model_with_region_penalty_matches_finite_differences(name):
+def test_stage2_model_with_region_terms_matches_finite_differences(name):
+    """Stage 2's knot model: the quadratic penalty (restoration: weight w > 0, mu = 0, footprints
+    partly outside) and the log barrier (mu > 0, footprints strictly inside both regions)."""
     system = make_system(name)
     faces = 8
     model = stage2_model(system, faces=faces)
+    names = list(model.term_names)
     rng = np.random.default_rng(6)
-    checked = 0
+    penalised = 0
     for a in range(system.n_modes):
         for _ in range(3):
             x, u = _random_point(system, rng)
-            r = np.concatenate([np.eye(system.n_modes)[a], _random_regions(rng, faces), [50.0]])
+            p = np.eye(system.n_modes)[a]
+            r = np.concatenate([p, _random_regions(rng, faces), [50.0, 0.0]])
             terms = np.asarray(model.terms(x, u, r)).ravel()
-            if terms[list(model.term_names).index("regions")] > 0:
-                checked += 1
-            _fd_check(model, x, u, r, second=True, h=1e-7)
-    assert checked >= 1  # the penalty was active at some of the points
+            penalised += terms[names.index("regions")] > 0
+            assert terms[names.index("barrier")] == 0.0
+            _fd_check(model, x, u, r, second=True, h=1e-6)
+            inside = np.concatenate([_region_around(system, x, rng, faces, 0.05) for _ in range(2)])
+            r = np.concatenate([p, inside, [0.0, 0.2]])
+            terms = np.asarray(model.terms(x, u, r)).ravel()
+            assert np.isfinite(terms[names.index("barrier")]) and terms[names.index("regions")] == 0.0
+            _fd_check(model, x, u, r, second=True, h=1e-6)  # smooth: a larger step, less round-off
+    assert penalised >= 1  # the penalty was active at some of the points
 
 
 @pytest.mark.parametrize("name", available_systems())
