@@ -405,7 +405,8 @@ def scaling(obstacles=(5, 10, 20, 30, 50), horizons=(100, 200, 400, 800, 1600), 
     Obstacles: :func:`obstacle_field` (seed, N) in a 20 m field; each run a fresh IRIS cache, so
     regions are computed. ``whole``: the whole pipeline (``timings`` of the result: seed,
     regions, stage1, stage2, total); otherwise only the seed paths and the regions, run as the
-    pipeline runs them. Horizon: :func:`horizon_problem` (T), whole pipeline. Sizes are
+    pipeline runs them, with their CPU times too (``*_cpu``: this process's, which a shared machine
+    disturbs less than wall time). Horizon: :func:`horizon_problem` (T), whole pipeline. Sizes are
     interleaved round by round; per size the minimum and the median over ``runs``. Exponents:
     :func:`growth_exponent` of each quantity's minimum (the model time ~ size^p; p <= 1.1 is the
     issue's target). Returns dict(obstacles=[rows], horizon=[rows], exponents={...}).
@@ -424,20 +425,21 @@ def scaling(obstacles=(5, 10, 20, 30, 50), horizons=(100, 200, 400, 800, 1600), 
         system, env = problem.make_system(), problem.environment()
         ix, iy, _ = system.pose
         s, g = np.asarray(problem.start)[[ix, iy]], np.asarray(problem.goal)[[ix, iy]]
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         paths = homotopy_paths(env, s, g, system.circumradius + base.seed_margin, k=base.homotopy_classes,
                                max_pops=base.seed_max_pops)
-        t_seed = time.perf_counter() - t
-        t = time.perf_counter()
+        t_seed, c_seed = time.perf_counter() - t, time.process_time() - c
+        t, c = time.perf_counter(), time.process_time()
         pts = np.vstack([densify(sp.points, base.densify_step) for sp in paths])
         reg = compute_regions(env, 0.0, seed_points=pts, coverage_target=base.coverage_target,
                               max_regions=base.max_regions, seed=base.seed, cache_dir=cache)
-        t_reg = time.perf_counter() - t
-        return dict(seed=t_seed, regions=t_reg, total=t_seed + t_reg, classes=len(paths),
-                    n_regions=len(reg), coverage=round(reg.coverage, 4))
+        t_reg, c_reg = time.perf_counter() - t, time.process_time() - c
+        return dict(seed=t_seed, regions=t_reg, total=t_seed + t_reg, seed_cpu=c_seed, regions_cpu=c_reg,
+                    classes=len(paths), n_regions=len(reg), coverage=round(reg.coverage, 4))
 
     def measure(make, sizes, full):
-        keys = ("seed", "regions", "stage1", "stage2", "total") if full else ("seed", "regions", "total")
+        keys = (("seed", "regions", "stage1", "stage2", "total") if full
+                else ("seed", "regions", "total", "seed_cpu", "regions_cpu"))
         samples = {n: [] for n in sizes}
         with tempfile.TemporaryDirectory() as root:
             for r in range(runs):

@@ -112,7 +112,7 @@ def test_scaling_reports_rows_and_exponents():
     assert [r["obstacles"] for r in rows] == [3, 6]
     for r in rows:
         assert r["classes"] == 3 and r["n_regions"] >= 1 and r["seed_min_s"] > 0
-    assert set(out["exponents"]["obstacles"]) == {"seed", "regions", "total"}
+    assert set(out["exponents"]["obstacles"]) == {"seed", "regions", "total", "seed_cpu", "regions_cpu"}
 
 
 @pytest.mark.slow
