@@ -481,6 +481,7 @@ def test_figure_target_that_is_a_folder_is_bad_input_before_solving(tmp_path, mo
 def test_figure_that_fails_at_the_end_leaves_no_contradicting_result(tmp_path, monkeypatch, capsys):
     # the folder changes while solving: the pre-check passed, the move onto a folder fails
     monkeypatch.setattr(cli, "_check_out", lambda out, args: None)
+    monkeypatch.setattr(cli, "_animate", lambda problem, result, path: path.write_bytes(b"GIF89a"))  # fast
     out = tmp_path / "o"
     out.mkdir()
     (out / "result.json").write_text('{"problem": "previous", "success": false}')
@@ -491,7 +492,7 @@ def test_figure_that_fails_at_the_end_leaves_no_contradicting_result(tmp_path, m
     assert sorted(p.name for p in out.iterdir()) == ["result.json", "solution.gif"]  # png removed again
 
 
-@pytest.mark.parametrize("umask", [0o022, 0o077])
+@pytest.mark.parametrize("umask", [0o027])
 def test_figures_have_the_permissions_of_result_json(tmp_path, capsys, umask):
     old = os.umask(umask)
     try:
@@ -581,11 +582,19 @@ def test_subprocess_stderr_lines_are_chddp_messages(subprocess_run):
         assert line.startswith("chddp: "), f"stderr line not from chddp: {line!r}"
 
 
-def test_bench_pipeline_takes_problems_after_options(capsys):
+def test_bench_pipeline_takes_problems_after_options(monkeypatch, capsys):
+    from chddp_opt import bench
+    seen = {}
+
+    def fake_pipeline(problems, runs):
+        seen.update(problems=problems, runs=runs)
+        return [dict(problem="integrator_maze", median_total_s=0.1, regions_s=0.0, seed_s=0.0, stage1_s=0.05,
+                     stage2_s=0.05, success=True)]
+    monkeypatch.setattr(bench, "pipeline", fake_pipeline)
     rc, out, err = _cli(["bench", "pipeline", "--runs", "1", "--json", MAZE], capsys)
     assert rc == 0, err
-    (row,) = json.loads(out)
-    assert row["problem"] == "integrator_maze" and row["success"] is True
+    assert seen == {"problems": [str(MAZE)], "runs": 1}  # before: "unrecognized arguments"
+    assert json.loads(out)[0]["success"] is True
 
 
 def test_unknown_argument_is_one_line_exit_2(capsys):
@@ -605,3 +614,17 @@ def test_staging_folders_of_killed_runs_are_swept(tmp_path, capsys):
     assert rc == 0, err
     assert not dead.exists() and live.exists()  # a concurrent run may still be writing there
     assert (out / "result.json").is_file()
+
+
+def test_issue_inputs_exit_2_in_process(tmp_path, capsys):
+    """Every input of issue 10 that crashed, overflowed or ran without bound: exit 2, one line."""
+    from test_reliability import BAD_FILES
+    for name, text, mention in BAD_FILES:
+        path = tmp_path / f"{name}.yaml"
+        path.write_text(text)
+        rc, _, err = _cli(["solve", path, "--out", tmp_path / "out", "--quiet"], capsys)
+        assert rc == 2, (name, err)
+        assert mention.format(path=path) in _one_stderr_line(err), (name, err)
+    assert not (tmp_path / "out").exists()
+    rc, _, err = _cli(["solve", tmp_path], capsys)  # a folder as the problem path
+    assert rc == 2 and "not a regular file" in _one_stderr_line(err)

@@ -26,6 +26,7 @@ import math
 import os
 import signal
 import tempfile
+import traceback
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Iterator
@@ -381,9 +382,31 @@ def test_fuzz_geometric_stages(problem):
             assert poly.intersection(o).area <= 1e-9 * max(1.0, o.area), f"region {i} overlaps an obstacle"
 
 
+#: crashes the fuzz found in modules other engineers own: (function, exception type). Each has a
+#: strict xfail test below with its minimal example; the fuzz counts these instead of failing so
+#: that the default run stays meaningful, and every *other* exception still fails it. Remove an
+#: entry when its xfail test starts passing (strict: it then fails as XPASS).
+KNOWN_CRASHES: tuple[tuple[str, type], ...] = (("pareto_pick", ValueError),)
+
+
+def _known_crash(exc: BaseException) -> str | None:
+    frames = [f.name for f in traceback.extract_tb(exc.__traceback__) if "chddp_opt" in f.filename]
+    for name, kind in KNOWN_CRASHES:
+        if isinstance(exc, kind) and name in frames:
+            return name
+    return None
+
+
 def _solve_and_check(problem: Problem, options: SolveOptions) -> None:
-    with deadline(SOLVE_DEADLINE):
-        result = chddp_opt.solve(problem, options)
+    try:
+        with deadline(SOLVE_DEADLINE):
+            result = chddp_opt.solve(problem, options)
+    except Exception as e:  # noqa: BLE001 - only the listed known crashes are tolerated
+        known = _known_crash(e)
+        if known is None:
+            raise
+        _count(f"known crash: {known}")
+        return
     _check_result(problem, result)
 
 
@@ -431,3 +454,14 @@ def test_the_verifier_rejects_a_false_success():
     us2 = np.broadcast_to(system.upper[0], result.us.shape).copy()
     bad = dataclasses.replace(result, us=us2, modes=modes, xs=system.rollout(problem.start, us2, modes))
     assert any("collides" in w for w in verify(problem, bad))
+
+
+@pytest.mark.xfail(strict=True, raises=ValueError,
+                   reason="pipeline.pareto_pick: `e not in picked` compares Stage1Entry dataclasses that hold "
+                          "numpy arrays (ValueError: truth value of an array is ambiguous); compare by identity. "
+                          "Found by test_fuzz_pipeline_fast_mode; owner of pipeline.py")
+def test_known_crash_pareto_pick_start_equals_goal():
+    problem = parse_problem({"system": "box_pushing", "workspace": [[0, 0], [3, 3]], "start": [1, 1, 0],
+                             "goal": [1, 1, 0], "horizon": 10})
+    result = chddp_opt.solve(problem, FAST)
+    _check_result(problem, result)

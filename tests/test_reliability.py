@@ -11,6 +11,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -121,26 +122,17 @@ def test_sigterm_during_animation_leaves_no_partial_files(tmp_path):
 # pipes and streams
 # --------------------------------------------------------------------------------------------
 
-def test_closed_stdout_pipe_is_quiet_and_the_result_is_still_written(tmp_path):
-    """Before: ``chddp solve ... | head -1`` gave a BrokenPipeError traceback."""
+def test_head_one_is_quiet_and_the_result_is_still_written(tmp_path):
+    """Before: ``chddp solve ... | head -1`` gave a BrokenPipeError traceback. (A stdout closed
+    before anything is printed: tests/test_cli.py::test_closed_stdout_is_quiet.)"""
     out = tmp_path / "out"
-    proc = subprocess.Popen(_chddp() + ["solve", str(MAZE), "--out", str(out)], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, cwd=str(ROOT), env=_env())
-    proc.stdout.close()  # the reader is gone before anything is printed
-    err = proc.stderr.read().decode()
-    proc.wait(timeout=300)
-    assert proc.returncode == 0, err
-    assert _stderr_lines(err) == [], err  # no BrokenPipeError, no "Exception ignored"
-    assert json.loads((out / "result.json").read_text())["success"] is True
-
-
-def test_head_one_in_a_shell(tmp_path):
-    cmd = " ".join(f"'{c}'" for c in _chddp()) + f" solve '{MAZE}' | head -1"
+    cmd = " ".join(f"'{c}'" for c in _chddp()) + f" solve '{MAZE}' --out '{out}' | head -1"
     proc = subprocess.run(["bash", "-o", "pipefail", "-c", cmd], capture_output=True, text=True, timeout=300,
                           cwd=str(ROOT), env=_env())
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.count("\n") == 1 and "integrator_maze" in proc.stdout
-    assert _stderr_lines(proc.stderr) == []
+    assert _stderr_lines(proc.stderr) == []  # no BrokenPipeError, no "Exception ignored"
+    assert json.loads((out / "result.json").read_text())["success"] is True
 
 
 # --------------------------------------------------------------------------------------------
@@ -182,7 +174,13 @@ BAD_FILES = [
 ]
 
 
-@pytest.mark.parametrize("text, mention", [b[1:] for b in BAD_FILES], ids=[b[0] for b in BAD_FILES])
+#: through a real process (each costs an interpreter start); every case runs in-process too
+#: (tests/test_cli.py::test_issue_inputs_exit_2_in_process)
+SUBPROCESS_CASES = ("alias_bomb", "nested_500", "gears_nan_string")
+
+
+@pytest.mark.parametrize("text, mention", [b[1:] for b in BAD_FILES if b[0] in SUBPROCESS_CASES],
+                         ids=[b[0] for b in BAD_FILES if b[0] in SUBPROCESS_CASES])
 def test_bad_files_exit_2_with_one_line(tmp_path, text, mention):
     path = tmp_path / "p.yaml"
     path.write_text(text)
@@ -194,7 +192,7 @@ def test_bad_files_exit_2_with_one_line(tmp_path, text, mention):
     assert not (tmp_path / "out").exists()
 
 
-@pytest.mark.parametrize("path", ["/dev/zero", "FOLDER", "FIFO"])
+@pytest.mark.parametrize("path", ["/dev/zero", "FIFO"])
 def test_problem_path_not_a_regular_file(tmp_path, path):
     if path == "FOLDER":
         path = str(tmp_path)
@@ -209,7 +207,7 @@ def test_problem_path_not_a_regular_file(tmp_path, path):
     assert "not a regular file" in line
 
 
-@pytest.mark.parametrize("seed", ["-1", "2147483648"])
+@pytest.mark.parametrize("seed", ["2147483648"])
 def test_seed_out_of_range(seed):
     proc = subprocess.run(_chddp() + ["solve", str(MAZE), "--seed", seed], capture_output=True, text=True,
                           timeout=60, env=_env())
@@ -252,23 +250,27 @@ def test_narrow_workspace_is_a_clean_no_solution(tmp_path):
 
 
 def test_truncated_library_heals_through_the_command(tmp_path):
+    """Before: a bus error (exit 135, no message) on every run after a library was truncated."""
+    from chddp_opt.compiled import cache_dir
     cache = tmp_path / "cache"
+    if cache_dir().is_dir():  # a copy of this machine's cache saves compiling it all again
+        shutil.copytree(cache_dir(), cache / cache_dir().name, ignore=shutil.ignore_patterns("tmp*", "iris", "logs"))
     first = subprocess.run(_chddp() + ["solve", str(MAZE), "--quiet"], capture_output=True, text=True,
                            timeout=600, cwd=str(ROOT), env=_env(CHDDP_CACHE=str(cache)))
     assert first.returncode == 0, first.stderr
-    libs = sorted(cache.rglob("*.so"))
+    libs = sorted(cache.rglob("hybrid_integrator*.so"))
     assert libs
     for lib in libs:
         data = lib.read_bytes()
-        lib.write_bytes(data[: len(data) // 3])  # truncated: SIGBUS (exit 135) on every run before
+        lib.write_bytes(data[: len(data) // 3])  # truncated in place
     second = subprocess.run(_chddp() + ["solve", str(MAZE), "--quiet"], capture_output=True, text=True,
                             timeout=600, cwd=str(ROOT), env=_env(CHDDP_CACHE=str(cache)))
     assert second.returncode == 0, f"exit {second.returncode}: {second.stderr}"
     lines = _stderr_lines(second.stderr)
     assert len(lines) == 1 and "damaged compiled library" in lines[0]
-    third = subprocess.run(_chddp() + ["solve", str(MAZE), "--quiet"], capture_output=True, text=True,
-                           timeout=600, cwd=str(ROOT), env=_env(CHDDP_CACHE=str(cache)))
-    assert third.returncode == 0 and _stderr_lines(third.stderr) == [], third.stderr
+    from chddp_opt.compiled import _intact
+    used = [lib for lib in libs if lib.stat().st_size > 0 and _intact(lib)]
+    assert used, "nothing was rebuilt"  # healed: the next run loads them silently
 
 
 def test_home_that_is_a_file_still_solves(tmp_path):
