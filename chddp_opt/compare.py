@@ -86,6 +86,7 @@ def _run_job(job: _Job) -> dict:
                 mode_switches=int(r.mode_switches), horizon=int(r.horizon),
                 seconds=time.perf_counter() - t,
                 timings={k: float(v) for k, v in r.timings.items()}, reason=r.reason,
+                iterations={k: int(v) for k, v in r.iterations.items()},
                 initial=r.extra.get("kdrrt"), origin=r.extra.get("origin"),
                 xs=np.asarray(r.xs, float), modes=np.asarray(r.modes, int))
 
@@ -126,6 +127,15 @@ def _median_run(runs: list[dict]) -> dict | None:
     return next((r for r in runs if r.get("xs") is not None and len(r["xs"])), None)
 
 
+def _kdrrt_iterations(rs: list[dict]) -> dict:
+    """Median and largest number of KDRRT iterations over the runs that have a KDRRT stage (the
+    machine-independent measure of its budget), NaN otherwise."""
+    its = [r["iterations"]["kdrrt"] for r in rs if "kdrrt" in (r.get("iterations") or {})]
+    if not its:
+        return dict(kdrrt_iterations_median=math.nan, kdrrt_iterations_max=math.nan)
+    return dict(kdrrt_iterations_median=float(np.median(its)), kdrrt_iterations_max=float(np.max(its)))
+
+
 def _own_start(ok: list[dict]) -> dict:
     """For runs refined from a KDRRT plan (kdrrt+chddp): cost over the cost of the plan each run
     started from (mean and worst), and the fraction of runs with fewer mode switches than it."""
@@ -163,6 +173,7 @@ def _rows(runs: list[dict], problems: list[str], methods: list[str]) -> list[dic
                                              and kd_mean > 0 else math.nan),
                        kdrrt_switches_median=kd_sw_median,
                        **_own_start(ok),
+                       **_kdrrt_iterations(rs),
                        failures=sorted({f"{r['status']}: {r['reason']}".rstrip(": ")
                                         for r in rs if not r["success"]})[:5])
             rows.append(row)
@@ -287,7 +298,8 @@ def compare(paths: Sequence[str | os.PathLike], methods: Sequence[str], seeds: i
     cost_std, switches_mean, switches_median, time_mean, time_median, time_max,
     cost_over_kdrrt_mean (NaN for kdrrt itself or without KDRRT runs), kdrrt_switches_median,
     own_start_ratio_mean, own_start_ratio_max, fewer_switches_than_start (kdrrt+chddp: against
-    the KDRRT plan each run started from; NaN otherwise), failures. Raises ValueError on bad input, ProblemError on a bad problem file.
+    the KDRRT plan each run started from; NaN otherwise), kdrrt_iterations_median,
+    kdrrt_iterations_max (methods with a KDRRT stage), failures. Raises ValueError on bad input, ProblemError on a bad problem file.
     """
     import chddp_opt
 

@@ -80,8 +80,8 @@ class KDRRTOptions:
     goal_bias: float = 0.05
     goal_spread: float = 3.0
     angle_weight: float = 0.5
-    max_iterations: int = 300_000
-    time_limit: float = 60.0
+    max_iterations: int = 100_000
+    time_limit: float = 120.0
     intermediate_states: bool = True
     cache_size: int = 50_000
 
