@@ -28,16 +28,22 @@ Formulations of the region choice (:data:`FORMULATIONS`):
     cuts y_{t+1,k} <= sum_{j ~ k} y_tj (consecutive regions must intersect).
 ``hull``
     The convex hull (perspective) of the per-step disjunction: copies of both knots per region,
-    A_j p^j <= b_j y_tj, x_t = sum_j p^j; adjacency cuts as above; for translation-invariant
-    one-speed systems (``hybrid_integrator``) per-copy step cuts: the copy's step lies in
-    y_tj conv{0, dt u_max d_a} and u_t >= u_max sum_j gauge(step^j), so a relaxation that splits
-    a step between regions on both sides of an obstacle pays the detour.
+    A_j p^j <= b_j y_tj, x_t = sum_j p^j; adjacency cuts as above; optionally (``step_cuts``,
+    translation-invariant one-speed systems such as ``hybrid_integrator``) per-copy step cuts:
+    the copy's step lies in y_tj conv{0, dt u_max d_a} and u_t >= u_max sum_j gauge(step^j), so
+    a relaxation that splits a step between regions on both sides of an obstacle pays the detour.
 ``gcs``
     Marcucci et al.'s shortest paths in graphs of convex sets on the time-expanded region graph:
     flows e_{t,jk} (step t in j, step t+1 in k, R_j and R_k intersecting) with conservation
     sum_k e_{t,jk} = y_tj, sum_j e_{t,jk} = y_{t+1,k}, and one copy of each shared knot per edge
     in e_{t,jk} (R_j cap R_k); the per-region segment copies are sums of edge copies; the same
-    step cuts as ``hull``.
+    optional step cuts as ``hull``.
+
+Measured (``python -m chddp_opt.baselines.miqp --formulation-study``, SCIP 6.3, 2 shared cores):
+all formulations reach a proven 1 % gap within seconds on T = 20; below ~0.7 % the remaining gap
+is the discrete-direction (mode) gap, which all formulations share, and ``bigm`` -- the smallest
+LP -- closes it fastest, so it is the default. The step cuts tighten the root LP on paper but
+slowed both ``hull`` and ``gcs``; they are off by default.
 
 Solvers (:func:`choose_solver`): a licensed Gurobi or Mosek through Drake when one is available
 and its licence works (checked by solving; licence failures fall back and are recorded), else SCIP
@@ -83,7 +89,8 @@ class MIQPOptions:
     """Settings of the MIQP baseline.
 
     Attributes:
-        formulation: region choice, one of :data:`FORMULATIONS` (see the module docstring).
+        formulation: region choice, one of :data:`FORMULATIONS` (see the module docstring);
+            ``bigm`` (default) was the fastest to 1 % and to 1e-5 gaps in the formulation study.
         solver: ``auto`` (a licensed Gurobi, then Mosek, else SCIP) or one of them by name; a
             named licensed solver that fails falls back to SCIP (recorded in the result).
         horizon: T; default the problem's, else chosen as the pipeline does from the seed path.
@@ -102,7 +109,8 @@ class MIQPOptions:
             incumbent is polished by Clarabel (region rows met to ~1e-9 m), the regions keep 1e-7 m
             from the obstacles, and the result is re-checked by the exact collision check.
         adjacency: add the region adjacency cuts (bigm, hull; gcs has its flows).
-        step_cuts: hull and gcs: per-copy step and speed cuts where they are valid.
+        step_cuts: hull and gcs: per-copy step and speed cuts where they are valid (off by
+            default: measured, they slowed both formulations; see :data:`FORMULATION_VARIANTS`).
         tangent_cuts: linear tangents per convex cost term (0: none) added to the cones, so that
             the solver's first LP sees the curvature (valid inequalities, not approximations).
         reachability: drop region binaries of steps that cannot reach the region from the start
@@ -117,7 +125,7 @@ class MIQPOptions:
             ``{"heuristics/mpec/freq": 0}`` restores SCIP's own default for one).
     """
 
-    formulation: str = "hull"
+    formulation: str = "bigm"
     solver: str = "auto"
     horizon: int | None = None
     regions: RegionSet | None = field(default=None, repr=False)
@@ -127,7 +135,7 @@ class MIQPOptions:
     mip_gap: float = 1e-4
     region_margin: float = 0.0
     adjacency: bool = True
-    step_cuts: bool = True
+    step_cuts: bool = False
     tangent_cuts: int = 5
     reachability: bool = True
     goal_constraint: bool = False
@@ -1084,9 +1092,9 @@ FORMULATION_VARIANTS = {
     "bigm-scipdefaults": dict(formulation="bigm", scip_params={  # SCIP's own mpec and aggregation
         "heuristics/mpec/freq": 50, "separating/aggregation/freq": 10}),
     "hull": dict(formulation="hull"),
-    "hull-nostepcuts": dict(formulation="hull", step_cuts=False),
+    "hull-stepcuts": dict(formulation="hull", step_cuts=True),
     "gcs": dict(formulation="gcs"),
-    "gcs-nostepcuts": dict(formulation="gcs", step_cuts=False),
+    "gcs-stepcuts": dict(formulation="gcs", step_cuts=True),
 }
 
 
