@@ -37,6 +37,7 @@ import shapely
 import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
+from hypothesis.configuration import set_hypothesis_home_dir
 
 import chddp_opt
 from chddp_opt.ddp import DDPOptions
@@ -48,6 +49,9 @@ from chddp_opt.result import SolveStatus
 from chddp_opt.seeds import homotopy_paths, path_is_free
 from chddp_opt.stage1 import Stage1Options
 from chddp_opt.stage2 import Stage2Options
+
+# hypothesis keeps a constants cache in ./.hypothesis; keep it under the (ignored) pytest cache
+set_hypothesis_home_dir(str(Path(__file__).resolve().parents[1] / ".pytest_cache" / "hypothesis"))
 
 #: the fast mode: one homotopy class, no multi-start, few outer solves and DDP iterations
 FAST = SolveOptions(homotopy_classes=1, multi_start=False,
