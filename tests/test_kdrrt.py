@@ -54,7 +54,12 @@ def _check_plan(problem, result) -> None:
     assert rep.collision_free and result.collision_free
     assert np.all(_goal_error(system, xs[-1], problem.goal) <= problem.goal_tolerance + 1e-9)
     assert result.mode_switches == int(np.count_nonzero(np.diff(modes)))
-    assert result.cost == pytest.approx(sum(result.cost_terms.values()), rel=1e-9)
+    # cost = the objective's terms; switching is reported beside it (switch cost x switches)
+    terms = dict(result.cost_terms)
+    switching = terms.pop("switching", 0.0)
+    assert result.cost == pytest.approx(sum(terms.values()), rel=1e-9)
+    c = problem.mode_switch_cost if problem.mode_switch_cost is not None else system.mode_switch_cost
+    assert switching == pytest.approx(c * result.mode_switches)
 
 
 # ------------------------------------------------------------------------------------------

@@ -402,6 +402,13 @@ def _record(p: Plan, sc: Score | None) -> StageRecord:
     return StageRecord(StageStatus.SOLVED, p.iterations, p.seconds, "", details)
 
 
+def _switch_cost(problem: Problem, system: HybridSystem) -> float:
+    """Cost of one mode switch (reported as ``cost_terms.switching``, not part of ``cost``): the
+    problem's ``mode_switch_cost``, else the system's default -- the pipeline's rule."""
+    c = getattr(problem, "mode_switch_cost", None)
+    return float(getattr(system, "mode_switch_cost", 0.0) if c is None else c)
+
+
 def _plan_result(problem: Problem, system: HybridSystem, env: Environment, p: Plan, weights,
                  method: str, t_start: float) -> tuple[Result, Score | None]:
     """A KDRRT plan scored by :func:`chddp_opt.evaluation.score`, as a Result."""
@@ -412,7 +419,8 @@ def _plan_result(problem: Problem, system: HybridSystem, env: Environment, p: Pl
                               f"KDRRT: {rec.reason}", dict(kdrrt=rec)), None
     t = time.perf_counter()
     sc = score(system, env, np.asarray(problem.start, float), np.asarray(problem.goal, float),
-               np.asarray(problem.goal_tolerance, float), p.us, p.modes, weights)
+               np.asarray(problem.goal_tolerance, float), p.us, p.modes, weights,
+               switch_cost=_switch_cost(problem, system))
     t_score = time.perf_counter() - t
     rec = _record(p, sc)
     if sc.success:
