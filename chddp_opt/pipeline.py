@@ -30,7 +30,7 @@ from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
 from .systems import HybridSystem
 
 __all__ = ["SolveOptions", "HorizonOptions", "Candidate", "Context", "solve", "solve_candidate",
-           "solve_candidate_fixed_modes", "solve_from_trajectory", "choose_horizon", "failure_result"]
+           "solve_candidate_fixed_modes", "solve_plans", "solve_from_trajectory", "choose_horizon", "failure_result"]
 
 
 @dataclass(frozen=True)
@@ -333,28 +333,38 @@ def pareto_pick(entries: list[Stage1Entry], k: int) -> list[Stage1Entry]:
                         and (f.objective < e.objective or f.switches < e.switches) for f in entries)]
     front.sort(key=lambda e: e.objective)
     picked = front[:1] + sorted(front[1:], key=lambda e: e.switches)[:1]
-    picked += [e for e in front if e not in picked]
+    picked += [e for e in front if not any(e is q for q in picked)]  # identity: entries hold arrays
     return picked[:max(1, k)]
 
 
-def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
-                    ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
-                    starts: list | None = None, work: dict | None = None) -> tuple[Candidate, tuple]:
+def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
+                ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
+                starts: list | None = None, work: dict | None = None) -> tuple[list[Candidate], tuple]:
     """Stage 1 (:func:`stage1_portfolio`) then stage 2 on up to ``options.stage2_runs`` of its
-    mode sequences (:func:`pareto_pick`); returns the candidate with the lowest objective plus
-    switching cost and the start that gave the lowest stage-1 objective.
+    mode sequences (:func:`pareto_pick`); returns every stage-2 plan and the start that gave the
+    lowest stage-1 objective.
 
     Pure in ``ctx``: the result depends only on its arguments. work: seconds spent in stage 1
     and stage 2 are added to its "stage1" and "stage2" entries.
     """
     ref, entries = stage1_portfolio(ctx, seed_path, T, p_init, ref, us_init, starts, work)
-    best = None
+    plans = []
     for e in pareto_pick(entries, ctx.options.stage2_runs):
-        c = _finish(ctx, seed_path, T, e.result, ref)
-        best = c if best is None or _better(c, best, ctx.switch_cost) else best
+        plans.append(_finish(ctx, seed_path, T, e.result, ref))
         if work is not None:
-            work["stage2"] = work.get("stage2", 0.0) + c.stage2.record.seconds
-    return best, entries[0].start
+            work["stage2"] = work.get("stage2", 0.0) + plans[-1].stage2.record.seconds
+    return plans, entries[0].start
+
+
+def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
+                    ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
+                    starts: list | None = None, work: dict | None = None) -> tuple[Candidate, tuple]:
+    """:func:`solve_plans`, keeping the plan with the lowest objective plus switching cost."""
+    plans, won = solve_plans(ctx, seed_path, T, p_init, ref, us_init, starts, work)
+    best = plans[0]
+    for c in plans[1:]:
+        best = c if _better(c, best, ctx.switch_cost) else best
+    return best, won
 
 
 def _better(a: Candidate, b: Candidate, switch_cost: float) -> bool:
@@ -489,12 +499,13 @@ def solve_from_trajectory(problem: Problem, xs: np.ndarray, us: np.ndarray, mode
     timings = dict(regions=time.perf_counter() - t, seed=0.0, stage1=0.0, stage2=0.0)
     ctx = Context(problem, system, env, regions, options)
     if how == "stage1":
-        c, _ = solve_candidate(ctx, sp, len(modes), p_init=np.eye(system.n_modes)[modes], ref=xs, us_init=us,
-                               work=timings)
+        candidates, _ = solve_plans(ctx, sp, len(modes), p_init=np.eye(system.n_modes)[modes], ref=xs,
+                                    us_init=us, work=timings)
     else:
-        c = solve_candidate_fixed_modes(ctx, sp, us, modes)
-        timings["stage2"] = c.stage2.record.seconds
-    candidates = [c]
+        candidates = [solve_candidate_fixed_modes(ctx, sp, us, modes)]
+        timings["stage2"] = candidates[0].stage2.record.seconds
+    ok = [c for c in candidates if c.success]
+    c = min(ok, key=lambda c: c.cost) if ok else candidates[0]
     if options.modes_min_lengths and c.success:
         plans, record = merge_search(ctx, c)
         candidates += [replace(p, modes_record=record) for p in plans]
@@ -556,10 +567,10 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     t = time.perf_counter()
     # the whole portfolio on the shortest seed; on the others plain HDDP and the start that gave
     # the shortest seed its lowest stage-1 objective
-    first, won = solve_candidate(ctx, seeds[0], horizon(seeds[0]), work=timings)
+    candidates, won = solve_plans(ctx, seeds[0], horizon(seeds[0]), work=timings)
     others = [(0.0, "uniform")] + ([won] if won != (0.0, "uniform") else [])
-    candidates = [first] + [solve_candidate(ctx, sp, horizon(sp), starts=others, work=timings)[0]
-                            for sp in seeds[1:]]
+    for sp in seeds[1:]:
+        candidates += solve_plans(ctx, sp, horizon(sp), starts=others, work=timings)[0]
     if not any(c.success for c in candidates) and options.multi_start:
         # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
         # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
@@ -570,8 +581,8 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         if problem.horizon is None:
             starts += [(int(options.multi_start_factor * T0), a) for a in [None] + singles]
         for T, a in starts:
-            c, _ = solve_candidate(ctx, seeds[0], T, None if a is None else np.eye(system.n_modes)[a],
-                                   starts=[(0.0, "uniform" if a is None else "given")], work=timings)
+            c = solve_plans(ctx, seeds[0], T, None if a is None else np.eye(system.n_modes)[a],
+                            starts=[(0.0, "uniform" if a is None else "given")], work=timings)[0][0]
             how = f"multi-start T={T}" + ("" if a is None else f" from mode {a}")
             candidates.append(replace(c, note=f"{how}; {c.note}".rstrip("; ")))
             if c.success:

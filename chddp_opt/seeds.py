@@ -313,6 +313,8 @@ def _rrt(env, start_xy, goal_xy, inflation, time_limit, ob, og) -> SeedPath | No
     s = np.asarray(start_xy, float).reshape(2)
     g = np.asarray(goal_xy, float).reshape(2)
     (x0, y0), (x1, y1) = env.workspace
+    if x1 - x0 <= 2 * inflation or y1 - y0 <= 2 * inflation:
+        return None  # the inflated footprint does not fit: OMPL would get empty bounds
     space = ob.RealVectorStateSpace(2)
     bounds = ob.RealVectorBounds(2)
     bounds.setLow(0, x0 + inflation)

@@ -390,7 +390,7 @@ def test_fuzz_geometric_stages(problem):
 #: strict xfail test below with its minimal example; the fuzz counts these instead of failing so
 #: that the default run stays meaningful, and every *other* exception still fails it. Remove an
 #: entry when its xfail test starts passing (strict: it then fails as XPASS).
-KNOWN_CRASHES: tuple[tuple[str, type], ...] = (("pareto_pick", ValueError),)
+KNOWN_CRASHES: tuple[tuple[str, type], ...] = ()
 
 
 def _known_crash(exc: BaseException) -> str | None:
@@ -460,11 +460,8 @@ def test_the_verifier_rejects_a_false_success():
     assert any("collides" in w for w in verify(problem, bad))
 
 
-@pytest.mark.xfail(strict=True, raises=ValueError,
-                   reason="pipeline.pareto_pick: `e not in picked` compares Stage1Entry dataclasses that hold "
-                          "numpy arrays (ValueError: truth value of an array is ambiguous); compare by identity. "
-                          "Found by test_fuzz_pipeline_fast_mode; owner of pipeline.py")
-def test_known_crash_pareto_pick_start_equals_goal():
+def test_start_equals_goal_solves_cleanly():
+    """Found by the fuzz: pareto_pick compared Stage1Entry records holding arrays (ValueError)."""
     problem = parse_problem({"system": "box_pushing", "workspace": [[0, 0], [3, 3]], "start": [1, 1, 0],
                              "goal": [1, 1, 0], "horizon": 10})
     result = chddp_opt.solve(problem, FAST)

@@ -225,28 +225,30 @@ NARROW = {"system": "box_pushing", "workspace": [[0, 0], [0.7, 10]], "start": [0
 
 
 def test_internal_error_exits_3_with_one_line_and_a_log(tmp_path):
-    """A workspace that holds the box but not OMPL's inflated bounds: seeds.rrt_path raises
-    RuntimeError (reported to its owner). Before: exit 1, the no-solution code, with a traceback."""
-    path = tmp_path / "narrow.yaml"
-    path.write_text(yaml.safe_dump(NARROW))
-    proc = subprocess.run(_chddp() + ["solve", str(path), "--quiet"], capture_output=True, text=True, timeout=300,
-                          cwd=str(ROOT), env=_env())
-    if proc.returncode == 1:
-        pytest.skip("seeds.py no longer crashes on this workspace (fixed): see the xfail below")
+    """A crash inside the solver (injected: the pipeline raises) in a real process: exit 3, one
+    line, the traceback in a log. Before: exit 1, the no-solution code, with a traceback."""
+    script = ("import sys, chddp_opt.pipeline as p\n"
+              "def crash(*a, **k):\n    raise RuntimeError('injected failure')\n"
+              "p.solve = crash\n"
+              "from chddp_opt.cli import main\n"
+              f"sys.exit(main(['solve', {str(MAZE)!r}, '--quiet']))\n")
+    proc = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=300,
+                          cwd=str(ROOT), env=_env(CHDDP_CACHE=str(tmp_path / "cache")))
     assert proc.returncode == 3, proc.stderr
     (line,) = _stderr_lines(proc.stderr)
-    assert line.startswith("chddp: internal error: RuntimeError")
+    assert line.startswith("chddp: internal error: RuntimeError: injected failure")
     log = Path(line.split("traceback in ")[1].split(";")[0])
     assert "Traceback (most recent call last)" in log.read_text()
 
 
-@pytest.mark.xfail(strict=True, reason="seeds._rrt passes empty bounds to OMPL when the workspace is narrower "
-                                       "than 2 (circumradius + rrt_retry_margin): owner of seeds.py")
 def test_narrow_workspace_is_a_clean_no_solution(tmp_path):
+    """The workspace holds the box but not the inflated footprint the seed planners use: before,
+    OMPL got empty bounds and raised; now no seed path is found, a clear status."""
     import chddp_opt
     from chddp_opt.problem import parse_problem
+    from chddp_opt.result import SolveStatus
     result = chddp_opt.solve(parse_problem(NARROW))
-    assert result.status is not None
+    assert result.status is SolveStatus.NO_PATH and not result.success and result.reason
 
 
 def test_truncated_library_heals_through_the_command(tmp_path):

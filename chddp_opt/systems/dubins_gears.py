@@ -25,7 +25,10 @@ def dubins_gears(dt: float = 0.1, gears=(1.0, 0.5, -0.5), max_curvature: float =
     return HybridSystem("dubins_gears", x, k, modes, lower=[-max_curvature], upper=[max_curvature],
                         dt=dt, footprint=footprint, pose=(0, 1, 2), mode_labels=labels,
                         state_labels=("x", "y", "theta"), control_labels=("curvature",),
-                        params=dict(gears=gears, max_curvature=max_curvature, length=length, width=width))
+                        params=dict(gears=gears, max_curvature=max_curvature, length=length, width=width),
+                        # a gear change: stopping and shifting, about 3 steps at full curvature
+                        # (measured: the knee of objective against gear changes, see README)
+                        mode_switch_cost=3.0)
 
 
 register_system("dubins_gears", dubins_gears,

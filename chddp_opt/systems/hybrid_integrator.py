@@ -24,7 +24,8 @@ def hybrid_integrator(dt: float = 0.1, modes: int = 8, max_speed: float = 1.0) -
                         continuous=False, footprint=None, pose=(0, 1, None),
                         mode_labels=tuple(f"{round(360 * a / modes)} deg" for a in range(modes)),
                         state_labels=("x", "y"), control_labels=("speed",),
-                        params=dict(modes=modes, max_speed=max_speed))
+                        params=dict(modes=modes, max_speed=max_speed),
+                        mode_switch_cost=1.0)  # a change of direction: one step of full effort
 
 
 register_system("hybrid_integrator", hybrid_integrator, dict(modes=8, max_speed=1.0))
