@@ -16,7 +16,7 @@ from .environment import CollisionReport, Environment, check_trajectory
 from .objective import ObjectiveWeights, evaluate
 from .systems import HybridSystem
 
-__all__ = ["Score", "score", "goal_error", "mode_switches", "shortest_segment"]
+__all__ = ["Score", "score", "goal_error", "mode_switches", "shortest_segment", "switch_matrix", "switching"]
 
 
 def goal_error(system: HybridSystem, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -30,6 +30,25 @@ def goal_error(system: HybridSystem, x: np.ndarray, goal: np.ndarray) -> np.ndar
 def mode_switches(modes: np.ndarray) -> int:
     """Number of knots t with modes[t] != modes[t-1]."""
     return int(np.count_nonzero(np.diff(np.asarray(modes, int))))
+
+
+def switch_matrix(system: HybridSystem, override: float | None = None) -> np.ndarray:
+    """(N_a, N_a) cost of switching from mode a to mode b: the problem's one number
+    (``mode_switch_cost``) where given, else the system's default (:attr:`HybridSystem.switch_costs`)."""
+    if override is None:
+        return system.switch_costs
+    C = np.full((system.n_modes, system.n_modes), float(override))
+    np.fill_diagonal(C, 0.0)
+    return C
+
+
+def switching(C: np.ndarray | float, modes: np.ndarray) -> float:
+    """Switching cost of a mode sequence (T,): sum of C[modes[t-1], modes[t]] (C a matrix, or one
+    number per switch)."""
+    modes = np.asarray(modes, int)
+    if np.ndim(C) == 0:
+        return float(C) * mode_switches(modes)
+    return float(np.sum(np.asarray(C)[modes[:-1], modes[1:]])) if len(modes) > 1 else 0.0
 
 
 def shortest_segment(modes: np.ndarray) -> int:
@@ -65,14 +84,15 @@ class Score:
 
 def score(system: HybridSystem, env: Environment, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray,
           us: np.ndarray, modes: np.ndarray, weights: ObjectiveWeights = ObjectiveWeights(),
-          switch_cost: float = 0.0) -> Score:
+          switch_cost: float | np.ndarray = 0.0) -> Score:
     """Re-simulate, evaluate the objective, the goal error and the exact collision check;
-    switch_cost: the problem's cost per mode switch (its term is reported beside the cost)."""
+    switch_cost: cost per mode switch, one number or an (N_a, N_a) matrix (:func:`switch_matrix`);
+    its term is reported beside the cost, not in it."""
     us = np.asarray(us, float).reshape(-1, system.m)
     modes = np.asarray(modes, int)
     xs = system.rollout(x0, us, modes)
     cost, terms = evaluate(system, x0, goal, tol, us, modes, weights)
-    terms = dict(terms, switching=float(switch_cost) * mode_switches(modes))
+    terms = dict(terms, switching=switching(switch_cost, modes))
     err = goal_error(system, xs[-1], goal)
     report = check_trajectory(env, system.footprint, system.config(xs))
     return Score(xs=xs, cost=cost, cost_terms=terms, goal_error=err,

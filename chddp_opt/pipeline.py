@@ -18,7 +18,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from .environment import Environment
-from .evaluation import Score, mode_switches, score
+from .evaluation import Score, mode_switches, score, switch_matrix, switching
 from .objective import ObjectiveWeights, evaluate
 from .paths import densify
 from .problem import Problem
@@ -154,10 +154,10 @@ class Context:
         return np.asarray(self.problem.start, float)
 
     @property
-    def switch_cost(self) -> float:
-        """Cost of one mode switch: the problem's ``mode_switch_cost``, else the system's default."""
-        c = getattr(self.problem, "mode_switch_cost", None)
-        return self.system.mode_switch_cost if c is None else float(c)
+    def switch_cost(self) -> np.ndarray:
+        """(N_a, N_a) cost of each mode switch: the problem's ``mode_switch_cost``, else the
+        system's default (:func:`chddp_opt.evaluation.switch_matrix`)."""
+        return switch_matrix(self.system, getattr(self.problem, "mode_switch_cost", None))
 
     def score(self, us: np.ndarray, modes: np.ndarray) -> Score:
         p = self.problem
@@ -341,15 +341,23 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
                 ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
                 starts: list | None = None, work: dict | None = None) -> tuple[list[Candidate], tuple]:
     """Stage 1 (:func:`stage1_portfolio`) then stage 2 on up to ``options.stage2_runs`` of its
-    mode sequences (:func:`pareto_pick`); returns every stage-2 plan and the start that gave the
+    mode sequences (:func:`pareto_pick`), and on as many more (lowest stage-1 objective first)
+    while fewer than that succeeded; returns every stage-2 plan and the start that gave the
     lowest stage-1 objective.
 
     Pure in ``ctx``: the result depends only on its arguments. work: seconds spent in stage 1
     and stage 2 are added to its "stage1" and "stage2" entries.
     """
     ref, entries = stage1_portfolio(ctx, seed_path, T, p_init, ref, us_init, starts, work)
+    k = ctx.options.stage2_runs
+    picked = pareto_pick(entries, k)
+    # the stage-1 objective ignores collisions: when a picked sequence fails in stage 2, the
+    # next ones (by objective) are tried, at most k more
+    rest = [e for e in entries if not any(e is q for q in picked)][:k]
     plans = []
-    for e in pareto_pick(entries, ctx.options.stage2_runs):
+    for i, e in enumerate(picked + rest):
+        if i >= len(picked) and sum(c.success for c in plans) >= len(picked):
+            break
         plans.append(_finish(ctx, seed_path, T, e.result, ref))
         if work is not None:
             work["stage2"] = work.get("stage2", 0.0) + plans[-1].stage2.record.seconds
@@ -367,11 +375,11 @@ def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarra
     return best, won
 
 
-def _better(a: Candidate, b: Candidate, switch_cost: float) -> bool:
+def _better(a: Candidate, b: Candidate, switch_cost) -> bool:
     """a beats b: success first, then objective plus switching cost."""
     if a.success != b.success:
         return a.success
-    return a.cost + switch_cost * mode_switches(a.modes) < b.cost + switch_cost * mode_switches(b.modes)
+    return a.cost + switching(switch_cost, a.modes) < b.cost + switching(switch_cost, b.modes)
 
 
 def solve_candidate_fixed_modes(ctx: Context, seed_path: SeedPath, us: np.ndarray, modes: np.ndarray,
@@ -604,12 +612,12 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
 
 
 def _result(problem: Problem, system: HybridSystem, method: str, seed: int, candidates: list,
-            seeds: list, timings: dict, switch_cost: float = 0.0, extra_stages: dict | None = None) -> Result:
+            seeds: list, timings: dict, switch_cost=0.0, extra_stages: dict | None = None) -> Result:
     """The best candidate as a Result (successful ones first, by objective plus switching cost;
     then the least bad), all kept."""
     ok = [c for c in candidates if c.success]
     best = min(ok or candidates, key=lambda c: (not c.collision.collision_free, not c.reached_goal,
-                                                 c.cost + switch_cost * mode_switches(c.modes)))
+                                                 c.cost + switching(switch_cost, c.modes)))
     if ok:
         status, reason = SolveStatus.SOLVED, ""
     elif not best.collision.collision_free:

@@ -97,8 +97,11 @@ def _check_solution(problem: Problem, result) -> None:
     cost, terms = evaluate(system, problem.start, problem.goal, problem.goal_tolerance, us, modes)
     assert result.cost == pytest.approx(cost, rel=1e-9, abs=1e-9)
     assert set(result.cost_terms) == set(terms) | {"switching"}
-    c_sw = problem.mode_switch_cost if problem.mode_switch_cost is not None else system.mode_switch_cost
-    assert result.cost_terms["switching"] == pytest.approx(c_sw * result.mode_switches)
+    # the switching term: the problem's cost per switch, else the system's (per pair of modes)
+    C = system.switch_costs if problem.mode_switch_cost is None else np.full((system.n_modes,) * 2,
+                                                                              problem.mode_switch_cost)
+    expected = sum(C[a, b] for a, b in zip(modes[:-1], modes[1:]) if a != b)
+    assert result.cost_terms["switching"] == pytest.approx(expected)
 
 
 # ------------------------------------------------------------------------------------------
@@ -109,9 +112,10 @@ def _check_solution(problem: Problem, result) -> None:
 def test_shipped_problem_solved(solved, path):
     problem, result = solved(path)
     _check_solution(problem, result)
-    # the chosen trajectory is the cheapest successful candidate
+    # the chosen trajectory is the successful candidate with the lowest objective + switching
     ok = [c for c in result.candidates if c.success]
-    assert ok and result.cost == pytest.approx(min(c.cost for c in ok), rel=1e-12)
+    total = lambda c: c.cost + c.cost_terms["switching"]
+    assert ok and result.cost + result.cost_terms["switching"] == pytest.approx(min(map(total, ok)), rel=1e-12)
     # every candidate's own claims hold too (the exact check of its trajectory)
     system = problem.make_system()
     for c in result.candidates:

@@ -63,9 +63,10 @@ def box_pushing(dt: float = 0.1, width: float = 0.5, length: float = 0.5, max_sp
         mode_labels=("push -x face", "push -y face", "push +x face", "push +y face"),
         state_labels=("px", "py", "theta"), control_labels=("v", "phi"), contact=contact,
         params=dict(width=width, length=length, max_speed=max_speed, motion_cone_deg=motion_cone_deg),
-        # a face change: the pusher walks to the next face, about 1 s = 10 steps of full-effort
-        # pushing (measured: costs <= 1 % of objective on random problems, see README)
-        mode_switch_cost=10.0)
+        # a face change: the pusher walks to the next face, about 0.5 s = 5 steps of full-effort
+        # pushing (measured, README: objective flat in 1..10 on random problems; at 10 a
+        # shipped problem trades 8 % of objective for one switch fewer)
+        mode_switch_cost=5.0)
 
 
 register_system("box_pushing", box_pushing,

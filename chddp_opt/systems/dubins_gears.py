@@ -26,9 +26,16 @@ def dubins_gears(dt: float = 0.1, gears=(1.0, 0.5, -0.5), max_curvature: float =
                         dt=dt, footprint=footprint, pose=(0, 1, 2), mode_labels=labels,
                         state_labels=("x", "y", "theta"), control_labels=("curvature",),
                         params=dict(gears=gears, max_curvature=max_curvature, length=length, width=width),
-                        # a gear change: stopping and shifting, about 3 steps at full curvature
-                        # (measured: the knee of objective against gear changes, see README)
-                        mode_switch_cost=3.0)
+                        mode_switch_cost=gear_change_costs(gears))
+
+
+def gear_change_costs(gears) -> np.ndarray:
+    """(N, N) default cost of changing gear: 10 for a reversal (stop and drive off the other way,
+    about 1 s = 10 steps of full-curvature effort), 1 between gears of one direction (a shift).
+    Measured on random problems (README): a single number cannot tell the two apart; at 3 the
+    parking problem kept 4 reversals, at 10 a slalom lost its slow-gear stretch."""
+    s = np.sign(np.asarray(gears, float))
+    return np.where(s[:, None] == s[None, :], 1.0, 10.0)
 
 
 register_system("dubins_gears", dubins_gears,

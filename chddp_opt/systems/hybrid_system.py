@@ -42,8 +42,10 @@ class HybridSystem:
         mode_labels, state_labels, control_labels: names for plots and results.
         contact: optional ``(x (n,), mode) -> (2,)`` world point where the actuator touches
             (drawn in animations).
-        mode_switch_cost: default cost of one mode switch in the objective's units (a problem
-            may override it with ``mode_switch_cost``); switching is reported as its own cost term.
+        mode_switch_cost: default cost of a mode switch in the objective's units: one number for
+            every switch, or an (N_a, N_a) matrix whose entry [a, b] is the cost of switching from
+            mode a to mode b (a problem may override it with one number, ``mode_switch_cost``);
+            switching is reported as its own cost term.
 
     The system is immutable and compares by value (:attr:`key`: a hash of its discrete dynamics,
     bounds, footprint and labels), so models compiled for one system serve every equal one;
@@ -57,7 +59,7 @@ class HybridSystem:
                  angle_indices: Sequence[int] | None = None,
                  mode_labels: Sequence[str] | None = None, state_labels: Sequence[str] | None = None,
                  control_labels: Sequence[str] | None = None, contact=None,
-                 params: dict | None = None, mode_switch_cost: float = 0.0):
+                 params: dict | None = None, mode_switch_cost: float | Sequence = 0.0):
         if not isinstance(state, ca.SX) or not isinstance(control, ca.SX):
             raise TypeError("state and control must be casadi.SX symbols")
         if not modes:
@@ -86,9 +88,12 @@ class HybridSystem:
         self.state_labels = tuple(state_labels or (f"x{i}" for i in range(self.n)))
         self.control_labels = tuple(control_labels or (f"u{i}" for i in range(self.m)))
         self._contact = contact
-        if not (mode_switch_cost >= 0 and np.isfinite(mode_switch_cost)):
-            raise ValueError(f"mode_switch_cost: must be finite and >= 0, got {mode_switch_cost}")
-        self.mode_switch_cost = float(mode_switch_cost)
+        C = np.broadcast_to(np.asarray(mode_switch_cost, float), (self.n_modes, self.n_modes)).copy()
+        if not (np.all(np.isfinite(C)) and np.all(C >= 0)):
+            raise ValueError("mode_switch_cost: must be finite and >= 0")
+        np.fill_diagonal(C, 0.0)
+        C.flags.writeable = False
+        self.switch_costs = C  # (N_a, N_a): cost of switching from mode a to mode b
 
         x, u = ca.SX.sym("x", self.n), ca.SX.sym("u", self.m)
         steps = []
@@ -189,7 +194,8 @@ class HybridSystem:
         for a in (self.lower, self.upper, np.zeros(0) if self.footprint is None else self.footprint):
             h.update(np.ascontiguousarray(a, float).tobytes())
         h.update(repr((self.dt, self.pose, self.angle_indices, self.mode_labels, self.state_labels,
-                       self.control_labels, self.mode_switch_cost)).encode())
+                       self.control_labels)).encode())
+        h.update(self.switch_costs.tobytes())
         return h.hexdigest()[:24]
 
     def __eq__(self, other: object) -> bool:
