@@ -41,6 +41,8 @@ def solve(problem, options=None, method: str = "chddp", *, seed: int | None = No
     else:
         from .baselines.miqp import solve as run
     if method == "chddp":
+        if time_limit is not None:
+            options = dataclasses.replace(options, time_limit=float(time_limit))
         return run(problem, options)
     return run(problem, options, time_limit=time_limit)
 

@@ -104,6 +104,9 @@ class SolveOptions:
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
+        time_limit: seconds (None: none). No stage run starts after it (a DDP solve that runs
+            on ends normally, about a second at most on the shipped problems); the best valid
+            trajectory found so far is returned and ``stages["limit"]`` says where it stopped.
     """
 
     seed: int = 0
@@ -126,6 +129,7 @@ class SolveOptions:
     stage2: Stage2Options = Stage2Options()
     horizon: HorizonOptions = HorizonOptions()
     cache_dir: str | None = None
+    time_limit: float | None = None
 
     def __post_init__(self):
         if self.homotopy_classes < 1:
@@ -136,6 +140,8 @@ class SolveOptions:
             raise ValueError("coverage_target in (0, 1] and max_regions >= 1 needed")
         if self.multi_start_factor < 1:
             raise ValueError("multi_start_factor: must be >= 1")
+        if self.time_limit is not None and not (self.time_limit > 0 and math.isfinite(self.time_limit)):
+            raise ValueError(f"time_limit: must be a positive number of seconds, got {self.time_limit}")
 
 
 @dataclass(frozen=True, eq=False)
@@ -148,6 +154,10 @@ class Context:
     env: Environment
     regions: RegionSet
     options: SolveOptions
+    deadline: float | None = None  # time.perf_counter() value of the time limit
+
+    def expired(self) -> bool:
+        return self.deadline is not None and time.perf_counter() > self.deadline
 
     @property
     def x0(self) -> np.ndarray:
@@ -256,6 +266,8 @@ def search_horizon(ctx: Context, seed_path: SeedPath) -> tuple[int, dict]:
         return Ts[0], {}
     scores = {}
     for T in Ts:
+        if scores and ctx.expired():
+            break
         ref = reference_states(system, seed_path.points, x0, goal, T)
         s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=0.0))
         j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
@@ -311,10 +323,12 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
         p_init = np.broadcast_to(np.asarray(p_init, float), (T, system.n_modes)).copy()
     entries: list[Stage1Entry] = []
     for w, start in starts or portfolio_starts(ctx, p_init):
+        if entries and ctx.expired():
+            break
         p0 = p_init if start == "given" else None if start == "uniform" else \
             np.tile(np.eye(system.n_modes)[start], (T, 1))
         s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
-                          p_init=p0)
+                          p_init=p0, deadline=ctx.deadline)
         if work is not None:
             work["stage1"] = work.get("stage1", 0.0) + s1.seconds
         if any(np.array_equal(s1.modes, e.result.modes) for e in entries):
@@ -357,6 +371,8 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
     plans = []
     for i, e in enumerate(picked + rest):
         if i >= len(picked) and sum(c.success for c in plans) >= len(picked):
+            break
+        if plans and ctx.expired():
             break
         plans.append(_finish(ctx, seed_path, T, e.result, ref))
         if work is not None:
@@ -405,7 +421,8 @@ def _finish(ctx: Context, seed_path: SeedPath, T: int, s1: Stage1Result, ref: np
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
     feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
-    s2 = solve_stage2(system, x0, goal, tol, s1.modes, s1.us, ref, feas, opts.stage2, opts.weights)
+    s2 = solve_stage2(system, x0, goal, tol, s1.modes, s1.us, ref, feas, opts.stage2, opts.weights,
+                      deadline=ctx.deadline)
     # the stage-1 trajectory is kept only when it is a valid solution and cheaper (restoration
     # into the regions can cost more than it saves)
     best = Candidate(seed_path, T, s1, s2, s1.us, s1.modes, ctx.score(s1.us, s1.modes), "stage 1", s2.note)
@@ -461,6 +478,8 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
     current, plans, tried, iterations = cand, [], [], 0
     for L in opts.modes_min_lengths:
+        if ctx.expired():
+            break
         modes = merge_short_segments(current.modes, L)
         if np.array_equal(modes, current.modes):
             continue
@@ -468,7 +487,7 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
         _, us_t, tr = track(system, x0, goal, tol, current.xs, modes, us0, opts.stage1)
         feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
         s2 = solve_stage2(system, x0, goal, tol, modes, us_t, current.xs, feas, opts.stage2, opts.weights,
-                          guide=current.stage2.segment_regions)
+                          guide=current.stage2.segment_regions, deadline=ctx.deadline)
         iterations += tr.iterations + s2.record.iterations
         tried.append(int(L))
         if s2.ddp is None:
@@ -558,7 +577,14 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     regions = compute_regions(env, 0.0, seed_points=pts, coverage_target=options.coverage_target,
                               max_regions=options.max_regions, seed=options.seed, cache_dir=options.cache_dir)
     timings["regions"] = time.perf_counter() - t
-    ctx = Context(problem, system, env, regions, options)
+    deadline = None if options.time_limit is None else t_start + options.time_limit
+    ctx = Context(problem, system, env, regions, options, deadline)
+    stopped = []  # where the time limit stopped the search
+
+    def expired(where: str) -> bool:
+        if ctx.expired() and not stopped:
+            stopped.append(where)
+        return bool(stopped)
 
     horizon_scores = {}
     if problem.horizon is None:
@@ -577,9 +603,11 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     # the shortest seed its lowest stage-1 objective
     candidates, won = solve_plans(ctx, seeds[0], horizon(seeds[0]), work=timings)
     others = [(0.0, "uniform")] + ([won] if won != (0.0, "uniform") else [])
-    for sp in seeds[1:]:
+    for k, sp in enumerate(seeds[1:], start=2):
+        if expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
+            break
         candidates += solve_plans(ctx, sp, horizon(sp), starts=others, work=timings)[0]
-    if not any(c.success for c in candidates) and options.multi_start:
+    if not any(c.success for c in candidates) and options.multi_start and not expired("the multi-start"):
         # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
         # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
         # here, with more steps (slow modes need them)
@@ -589,6 +617,8 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         if problem.horizon is None:
             starts += [(int(options.multi_start_factor * T0), a) for a in [None] + singles]
         for T, a in starts:
+            if expired("the multi-start"):
+                break
             c = solve_plans(ctx, seeds[0], T, None if a is None else np.eye(system.n_modes)[a],
                             starts=[(0.0, "uniform" if a is None else "given")], work=timings)[0][0]
             how = f"multi-start T={T}" + ("" if a is None else f" from mode {a}")
@@ -598,21 +628,27 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     # the mode-sequence search from the successful candidate with the lowest objective; its
     # plans join the candidates, and the choice below weighs switches
     ok = [c for c in candidates if c.success]
-    if ok and options.modes_min_lengths:
+    if ok and options.modes_min_lengths and not expired("the mode-sequence search"):
         plans, record = merge_search(ctx, min(ok, key=lambda c: c.cost))
         candidates += [replace(c, modes_record=record) for c in plans]
         timings["modes"] = record.seconds
+    expired("the last stage run")  # a run that started in time may end after the limit
     timings["total"] = time.perf_counter() - t_start
     extra = {}
+    if stopped:
+        extra["limit"] = StageRecord(StageStatus.TIME_LIMIT, seconds=timings["total"],
+                                     reason=f"time limit of {options.time_limit:g} s reached in {stopped[0]}")
     if horizon_scores:
         extra["horizon"] = StageRecord(StageStatus.CONVERGED, len(horizon_scores), timings["horizon"],
                                        details=dict(chosen=T_best, scores={str(k): round(v, 6)
                                                                           for k, v in horizon_scores.items()}))
-    return _result(problem, system, "chddp", options.seed, candidates, seeds, timings, ctx.switch_cost, extra)
+    return _result(problem, system, "chddp", options.seed, candidates, seeds, timings, ctx.switch_cost, extra,
+                   timed_out=bool(stopped))
 
 
 def _result(problem: Problem, system: HybridSystem, method: str, seed: int, candidates: list,
-            seeds: list, timings: dict, switch_cost=0.0, extra_stages: dict | None = None) -> Result:
+            seeds: list, timings: dict, switch_cost=0.0, extra_stages: dict | None = None,
+            timed_out: bool = False) -> Result:
     """The best candidate as a Result (successful ones first, by objective plus switching cost;
     then the least bad), all kept."""
     ok = [c for c in candidates if c.success]
@@ -620,6 +656,9 @@ def _result(problem: Problem, system: HybridSystem, method: str, seed: int, cand
                                                  c.cost + switching(switch_cost, c.modes)))
     if ok:
         status, reason = SolveStatus.SOLVED, ""
+    elif timed_out:
+        status = SolveStatus.TIME_LIMIT
+        reason = f"{extra_stages['limit'].reason} before a valid trajectory was found"
     elif not best.collision.collision_free:
         status = SolveStatus.COLLISION
         reason = ("stage 2 could not make any candidate collision free"

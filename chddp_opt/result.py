@@ -29,6 +29,7 @@ class SolveStatus(enum.Enum):
     COLLISION = "collision"  # the best trajectory found collides
     GOAL_NOT_REACHED = "goal_not_reached"  # collision free, goal outside the tolerance
     NOT_FOUND = "not_found"  # a sampling method found no trajectory in its budget
+    TIME_LIMIT = "time_limit"  # the time limit came before any valid trajectory
 
     @property
     def ok(self) -> bool:

@@ -168,11 +168,12 @@ def fill_idle_modes(system: HybridSystem, xs: np.ndarray, us: np.ndarray, modes:
 
 def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, ref: np.ndarray,
                  options: Stage1Options = Stage1Options(), us_init: np.ndarray | None = None,
-                 p_init: np.ndarray | None = None) -> Stage1Result:
+                 p_init: np.ndarray | None = None, deadline: float | None = None) -> Stage1Result:
     """Run stage 1 (HDDP) tracking ``ref`` (T+1, n); returns the mode sequence and its trajectory.
 
     us_init (T, m), p_init (T, N_a): initial controls and relaxed modes (default: mid-box controls,
-    uniform p).
+    uniform p). deadline: a ``time.perf_counter()`` value after which no further sparsity round
+    starts (the stage then ends with status ``time_limit``).
     """
     t0 = time.perf_counter()
     n, m, na = system.n, system.m, system.n_modes
@@ -199,7 +200,11 @@ def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     iterations, outer = 0, 0
     res = None
     inner = Counter()
+    timed_out = False
     for outer in range(1, options.max_outer + 1):
+        if outer > 1 and deadline is not None and time.perf_counter() > deadline:
+            timed_out = True
+            break
         params[:, 2 * n] = c_st
         ocp = OCP(model, z0, params.copy(), np.concatenate([goal, tol]).astype(float), lower, upper)
         res = solve_ddp(ocp, ws, options.ddp)
@@ -214,7 +219,11 @@ def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     modes = fill_idle_modes(system, xs[:-1], ws[:, :m], np.argmax(p, axis=1))
     one_hot = bool(np.all(p.max(axis=1) >= 1 - options.one_hot_tol))
     seconds = time.perf_counter() - t0
-    if one_hot:
+    if timed_out:
+        status, reason = StageStatus.TIME_LIMIT, f"time limit reached after {outer - 1} sparsity rounds"
+        if not one_hot:
+            reason += "; rounded to the most likely mode"
+    elif one_hot:
         status, reason = StageStatus.from_ddp(res.status), res.reason
     else:
         mixed = int(np.sum(p.max(axis=1) < 1 - options.one_hot_tol))

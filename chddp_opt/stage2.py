@@ -209,13 +209,15 @@ class Stage2Result:
 def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray,
                  modes: np.ndarray, us_init: np.ndarray, ref: np.ndarray, feasibility: Feasibility,
                  options: Stage2Options = Stage2Options(),
-                 weights: ObjectiveWeights = ObjectiveWeights(), guide: RegionSet | None = None
-                 ) -> Stage2Result:
+                 weights: ObjectiveWeights = ObjectiveWeights(), guide: RegionSet | None = None,
+                 deadline: float | None = None) -> Stage2Result:
     """Fixed-mode, collision-constrained DDP from the controls us_init (T, m) under modes (T,).
 
     ref (T+1, n): reference states, used to assign IRIS regions to knots when the start collides.
     guide: per-segment free regions (region t for segment t) to restore a colliding start into
-    instead, e.g. the regions around a nearby collision-free trajectory.
+    instead, e.g. the regions around a nearby collision-free trajectory. deadline: a
+    ``time.perf_counter()`` value after which no further barrier run starts (status
+    ``time_limit``; the best accepted iterate so far is returned).
     """
     t0 = time.perf_counter()
     modes = np.asarray(modes, int)
@@ -350,7 +352,11 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     start_us = us
     best, best_j, runs, iterations = None, np.inf, [], 0
     j_prev = np.inf
-    for _ in range(options.max_outer):
+    timed_out = False
+    for k in range(options.max_outer):
+        if k > 0 and deadline is not None and time.perf_counter() > deadline:
+            timed_out = True
+            break
         full, regions, free = regions_around(xs)
         ocp = ocp_for(regions, seg, 0.0, mu)
         F = faces_for(full, seg)
@@ -368,7 +374,9 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         if done:
             break
         mu = max(mu * options.barrier_factor, options.barrier_min)
-    record = StageRecord(StageStatus.from_ddp(best.status), iterations, time.perf_counter() - t0, best.reason,
+    status = StageStatus.TIME_LIMIT if timed_out else StageStatus.from_ddp(best.status)
+    reason = f"time limit reached after {len(runs)} barrier runs" if timed_out else best.reason
+    record = StageRecord(status, iterations, time.perf_counter() - t0, reason,
                          dict(restoration_iterations=restoration_iters, start=note or "stage-1 trajectory",
                               runs=len(runs), run_status=runs, barrier=mu, regions=len(feas.regions),
                               gains=best.K is not None))

@@ -105,3 +105,30 @@ def test_fixed_speed_car_without_horizon_does_not_alternate():
     assert reversals(system, result.modes) == 0
     assert mode_switches(result.modes) <= 2
     assert "horizon" in result.stages and result.stages["horizon"].details["chosen"] == result.horizon
+
+
+def test_time_limit_returns_the_best_valid_plan_so_far_and_says_where_it_stopped():
+    """A limit that cuts the search: the answer is the best valid candidate found by then (a true
+    solution, checked), and the result names the step that was stopped."""
+    import time
+
+    from chddp_opt.result import SolveStatus
+
+    problem = parse_problem(_box_problem())
+    t = time.perf_counter()
+    result = solve(problem, SolveOptions(time_limit=0.05))
+    elapsed = time.perf_counter() - t
+    assert "limit" in result.stages and result.stages["limit"].status.value == "time_limit"
+    assert "time limit of 0.05 s reached in" in result.stages["limit"].reason
+    assert elapsed < 120  # no hang: every stage run that starts is bounded (not a speed test)
+    full = solve(problem, SolveOptions())
+    assert len(result.candidates) < len(full.candidates)  # the search was really cut short
+    if result.success:
+        system = problem.make_system()
+        rep = check_trajectory(problem.environment(), system.footprint, system.config(result.xs))
+        assert rep.collision_free
+        np.testing.assert_allclose(system.rollout(problem.start, result.us, result.modes), result.xs, atol=1e-9)
+    else:
+        assert result.status is SolveStatus.TIME_LIMIT and "before a valid trajectory" in result.reason
+    with pytest.raises(ValueError, match="time_limit"):
+        SolveOptions(time_limit=-1.0)
