@@ -292,7 +292,8 @@ def compare(paths: Sequence[str | os.PathLike], methods: Sequence[str], seeds: i
     seeds: a number n (seeds 0..n-1) or the seeds themselves; chddp and miqp run the first seed
     only unless ``all_seeds``. workers: processes (default: CPU count, at most the number of
     runs; 1 runs here). out: folder for compare.json and the figures (None: nothing written).
-    time_limit: seconds per run for methods with a budget (KDRRT, MIQP). progress: tqdm bar (None:
+    time_limit: seconds per run, handed to :func:`chddp_opt.solve` for every method (None: each
+    method's default). progress: tqdm bar (None:
     only on a terminal). notes: if given, one line per skipped method is appended to it.
     Row keys: problem, method, runs, successes, success_rate, cost_mean, cost_se, cost_median,
     cost_std, switches_mean, switches_median, time_mean, time_median, time_max,
@@ -407,7 +408,7 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="run chddp and miqp on every seed too (default: seed 0 only)")
     c.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
     c.add_argument("--out", default=None, help="folder for compare.json, costs.png, *_trajectories.png")
-    c.add_argument("--time-limit", type=float, default=None, help="seconds per run (KDRRT, MIQP)")
+    c.add_argument("--time-limit", type=float, default=None, help="seconds per run, for every method (default: each method's own)")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=run)
     return c

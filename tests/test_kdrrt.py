@@ -58,8 +58,10 @@ def _check_plan(problem, result) -> None:
     terms = dict(result.cost_terms)
     switching = terms.pop("switching", 0.0)
     assert result.cost == pytest.approx(sum(terms.values()), rel=1e-9)
-    c = problem.mode_switch_cost if problem.mode_switch_cost is not None else system.mode_switch_cost
-    assert switching == pytest.approx(c * result.mode_switches)
+    C = system.switch_costs if problem.mode_switch_cost is None else None
+    expected = sum((C[a, b] if C is not None else problem.mode_switch_cost)
+                   for a, b in zip(modes[:-1], modes[1:]) if a != b)
+    assert switching == pytest.approx(expected)
 
 
 # ------------------------------------------------------------------------------------------

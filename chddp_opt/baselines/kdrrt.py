@@ -44,7 +44,7 @@ import numpy as np
 import shapely
 
 from ..environment import Environment, check_trajectory
-from ..evaluation import Score, mode_switches, score
+from ..evaluation import Score, mode_switches, score, switch_matrix
 from ..pipeline import SolveOptions, failure_result, solve_from_trajectory
 from ..problem import Problem
 from ..result import Result, SolveStatus, StageRecord, StageStatus
@@ -402,11 +402,10 @@ def _record(p: Plan, sc: Score | None) -> StageRecord:
     return StageRecord(StageStatus.SOLVED, p.iterations, p.seconds, "", details)
 
 
-def _switch_cost(problem: Problem, system: HybridSystem) -> float:
-    """Cost of one mode switch (reported as ``cost_terms.switching``, not part of ``cost``): the
-    problem's ``mode_switch_cost``, else the system's default -- the pipeline's rule."""
-    c = getattr(problem, "mode_switch_cost", None)
-    return float(getattr(system, "mode_switch_cost", 0.0) if c is None else c)
+def _switch_cost(problem: Problem, system: HybridSystem) -> np.ndarray:
+    """(N_a, N_a) cost of each mode switch (reported as ``cost_terms.switching``, not part of
+    ``cost``): the problem's ``mode_switch_cost``, else the system's default -- the pipeline's rule."""
+    return switch_matrix(system, getattr(problem, "mode_switch_cost", None))
 
 
 def _plan_result(problem: Problem, system: HybridSystem, env: Environment, p: Plan, weights,
