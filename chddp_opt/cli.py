@@ -4,6 +4,8 @@
                 [--plot] [--animate] [--time-limit S] [--quiet] [--debug]
     chddp bench speed [--json]
     chddp bench pipeline [--json] [--runs N] [PROBLEM.yaml ...]
+    chddp bench quality [--json] [PROBLEM.yaml ...]
+    chddp compare PROBLEM.yaml [...] [--methods M,...] [--seeds N] [--workers N] [--out DIR]
 
 Exit codes (``EXIT_*``): 0 solved; 1 no solution (one-line reason on stderr); 2 bad input (one
 line naming what is wrong, nothing written); 3 internal error (one line with the path of a
@@ -109,11 +111,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--quiet", action="store_true")
     s.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("which", choices=("speed", "pipeline"))
+    b.add_argument("which", choices=("speed", "pipeline", "quality"))
     b.add_argument("--json", action="store_true")
     b.add_argument("--runs", type=int, default=5)
     b.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     b.add_argument("problems", nargs="*")
+    from .compare import add_parser as _compare_parser
+
+    _compare_parser(sub)
     return p
 
 
@@ -392,6 +397,12 @@ def _solve(args) -> int:
     return EXIT_SOLVED
 
 
+def _compare(args) -> int:
+    from .compare import run
+
+    return run(args)
+
+
 def _bench(args) -> int:
     from . import bench
 
@@ -415,6 +426,21 @@ def _bench(args) -> int:
                  f"({h['hddp_us_per_knot_iter']:.2f} us/knot/iter, {h['iterations']} iterations)")
             for m in extra["memory"]:
                 _out(f"peak memory T={m['T']}: {m['peak_kib']:.0f} KiB ({m['bytes_per_knot']:.0f} B/knot)")
+        return EXIT_SOLVED
+    if args.which == "quality":
+        from .quality import quality
+
+        rows = quality(args.problems or None)
+        if args.json:
+            _out(json.dumps(rows))
+        else:
+            _out(f"{'problem':<16} {'cost':>9} {'switching':>9} {'switches':>8} {'shortest':>8} {'reversals':>9} "
+                 f"{'gap_regions_pct':>15} {'gap_exact_pct':>13}  ipopt collision free (regions/exact)")
+            for r in rows:
+                _out(f"{r['problem']:<16} {r['cost']:>9.3f} {r['switching']:>9.2f} {r['mode_switches']:>8} "
+                     f"{r['shortest_segment']:>8} {str(r['reversals']):>9} {r.get('gap_regions_pct', float('nan')):>15.3f} "
+                     f"{r.get('gap_exact_pct', float('nan')):>13.3f}  "
+                     f"{r.get('regions_ipopt_collision_free')}/{r.get('exact_ipopt_collision_free')}")
         return EXIT_SOLVED
     rows = bench.pipeline(args.problems or None, runs=args.runs)
     if args.json:
@@ -457,7 +483,7 @@ def main(argv: list[str] | None = None) -> int:
     debug = getattr(args, "debug", False)
     with _signals(), _quiet_libraries():
         try:
-            return _solve(args) if args.command == "solve" else _bench(args)
+            return {"solve": _solve, "bench": _bench, "compare": _compare}[args.command](args)
         except KeyboardInterrupt:
             _err("chddp: interrupted")
             return EXIT_SIGINT
