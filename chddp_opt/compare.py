@@ -300,7 +300,8 @@ def compare(paths: Sequence[str | os.PathLike], methods: Sequence[str], seeds: i
     cost_over_kdrrt_mean (NaN for kdrrt itself or without KDRRT runs), kdrrt_switches_median,
     own_start_ratio_mean, own_start_ratio_max, fewer_switches_than_start (kdrrt+chddp: against
     the KDRRT plan each run started from; NaN otherwise), kdrrt_iterations_median,
-    kdrrt_iterations_max (methods with a KDRRT stage), failures. Raises ValueError on bad input, ProblemError on a bad problem file.
+    kdrrt_iterations_max (methods with a KDRRT stage), failures. Raises ValueError on bad input,
+    ProblemError on a bad problem file.
     """
     import chddp_opt
 
@@ -363,7 +364,8 @@ def _execute(jobs: list[_Job], workers: int, progress: bool | None, names: dict)
         from tqdm import tqdm
     except ImportError:  # the bar is a convenience; the comparison runs without it
         tqdm = None
-    bar = (tqdm(total=len(jobs), desc="compare", unit="run", disable=None if progress is None else not progress)
+    disable = None if progress is None else not progress  # None: tqdm shows it on a terminal only
+    bar = (tqdm(total=len(jobs), desc="compare", unit="run", disable=disable)
            if tqdm is not None else None)
     runs = []
     try:
@@ -375,7 +377,8 @@ def _execute(jobs: list[_Job], workers: int, progress: bool | None, names: dict)
         else:
             import multiprocessing
 
-            with ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn")) as ex:
+            ctx = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
                 futures = {ex.submit(_run_job, j): j for j in jobs}
                 for f in as_completed(futures):
                     try:
@@ -408,7 +411,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                    help="run chddp and miqp on every seed too (default: seed 0 only)")
     c.add_argument("--workers", type=int, default=None, help="processes (default: CPU count)")
     c.add_argument("--out", default=None, help="folder for compare.json, costs.png, *_trajectories.png")
-    c.add_argument("--time-limit", type=float, default=None, help="seconds per run, for every method (default: each method's own)")
+    c.add_argument("--time-limit", type=float, default=None,
+                   help="seconds per run, for every method (default: each method's own)")
     c.add_argument("--no-progress", action="store_true", help="no progress bar")
     c.set_defaults(func=run)
     return c

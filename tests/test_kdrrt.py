@@ -140,7 +140,8 @@ def test_iteration_budget_gives_not_found():
     assert r.stages["kdrrt"].status is StageStatus.MAX_ITERATIONS
     assert "3 iterations" in r.reason
     doc = json.loads(json.dumps(r.to_json(), allow_nan=False))
-    assert doc["method"] == "kdrrt" and doc["status"] == "not_found" and doc["stages"]["kdrrt"]["status"] == "max_iterations"
+    assert doc["method"] == "kdrrt" and doc["status"] == "not_found"
+    assert doc["stages"]["kdrrt"]["status"] == "max_iterations"
 
 
 def test_time_limit_is_reported():
