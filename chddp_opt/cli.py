@@ -6,6 +6,8 @@
     chddp bench pipeline [--json] [--runs N] [PROBLEM.yaml ...]
     chddp bench quality [--json] [PROBLEM.yaml ...]
     chddp compare PROBLEM.yaml [...] [--methods M,...] [--seeds N] [--workers N] [--out DIR]
+    chddp simulate RESULT.json [--problem P.yaml] [--disturbance NAME=VALUE ...] [--rollouts N]
+                   [--seed S] [--baseline OTHER.json ...] [--barrier-mu MU ...] [--plot OUT.png] [--json]
 
 Exit codes (``EXIT_*``): 0 solved; 1 no solution (one-line reason on stderr); 2 bad input (one
 line naming what is wrong, nothing written); 3 internal error (one line with the path of a
@@ -26,6 +28,7 @@ logging is limited to errors. A closed stdout (``chddp solve ... | head -1``) is
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import json
 import math
@@ -116,10 +119,123 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--runs", type=int, default=5)
     b.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     b.add_argument("problems", nargs="*")
+    _simulate_parser(sub)
     from .compare import add_parser as _compare_parser
 
     _compare_parser(sub)
     return p
+
+
+# --------------------------------------------------------------------------------------------
+# chddp simulate (closed-loop evaluation, chddp_opt.simulate)
+# --------------------------------------------------------------------------------------------
+
+ROLLOUT_RANGE = (1, 100_000)
+
+
+def _rollouts(text: str) -> int:
+    try:
+        v = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    lo, hi = ROLLOUT_RANGE
+    if not lo <= v <= hi:
+        raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
+    return v
+
+
+def _barrier_mu(text: str) -> float:
+    try:
+        v = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(v) and 0 < v <= 1e3):
+        raise argparse.ArgumentTypeError(f"must be in (0, 1000], got {text}")
+    return v
+
+
+def _simulate_parser(sub) -> None:
+    m = sub.add_parser("simulate", help="closed-loop rollouts of a result's policy on a perturbed plant")
+    m.add_argument("result", help="a result.json written by chddp solve --out")
+    m.add_argument("--problem", default=None, help="its problem file (default: problems/NAME.yaml when unambiguous)")
+    m.add_argument("--disturbance", action="extend", nargs="+", default=[], metavar="NAME=VALUE",
+                   help="change the default disturbance (e.g. speed=0.2 c_scale=1.2), or a preset: zero, default")
+    m.add_argument("--rollouts", type=_rollouts, default=100, metavar="N")
+    m.add_argument("--seed", type=_seed, default=0, help=f"random seed in [{SEED_RANGE[0]}, {SEED_RANGE[1]}]")
+    m.add_argument("--baseline", action="append", default=[], metavar="RESULT.json",
+                   help="another result (e.g. --method kdrrt) replayed open loop on the same draws")
+    m.add_argument("--barrier-mu", action="append", type=_barrier_mu, default=[], metavar="MU",
+                   help="also the collision-aware gains with stage 2's barrier at this weight")
+    m.add_argument("--plot", default=None, metavar="OUT.png", help="draw the rollout spread")
+    m.add_argument("--json", action="store_true", help="print the report as JSON")
+    m.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
+
+
+def _simulate(args) -> int:
+    from . import simulate as sim
+    from .problem import ProblemError, load_problem
+
+    def bad(msg: str) -> int:
+        _err(_one_line(f"chddp: {msg}"))
+        return EXIT_BAD_INPUT
+
+    try:
+        disturbance = sim.Disturbance.parse(args.disturbance)
+        doc = sim.load_result_json(args.result)
+        if args.problem is None:
+            name = doc.get("problem")
+            if not isinstance(name, str):
+                return bad(f"{args.result}: names no problem; give --problem")
+            problem_path = sim.find_problem_file(args.result, name)
+        else:
+            problem_path = args.problem
+    except ValueError as e:
+        return bad(str(e))
+    try:
+        problem = load_problem(problem_path)
+    except ProblemError as e:
+        return bad(f"{e}")
+    if args.plot is not None:
+        plot = Path(args.plot)
+        if plot.is_dir() or (plot.exists() and not plot.is_file()):
+            return bad(f"--plot: {plot} is not a file name")
+        if not plot.parent.resolve().is_dir() or not os.access(plot.parent.resolve(), os.W_OK):
+            return bad(f"--plot: cannot write into {plot.parent.resolve()}")
+    system = problem.make_system()
+    try:
+        plan = sim.plan_from_json(doc, system, label="closed loop")
+        sim.check_plan_matches(problem, plan)
+    except ValueError as e:
+        return bad(f"{args.result}: {e}")
+    plans = [plan] if plan.K is not None else []
+    plans.append(plan.open_loop("open loop"))
+    for path in args.baseline:
+        try:
+            other = sim.load_result_json(path)
+            b = sim.plan_from_json(other, system, label=f"{other.get('method', 'baseline')} open loop")
+            sim.check_plan_matches(problem, b)
+        except ValueError as e:
+            return bad(f"--baseline {path}: {e}")
+        plans.append(b.open_loop(b.label))
+    for mu in args.barrier_mu:
+        try:
+            K = sim.barrier_gains(problem, plan, mu)
+        except ValueError as e:
+            return bad(f"--barrier-mu {mu:g}: {e}")
+        plans.append(dataclasses.replace(plan, label=f"closed loop, barrier {mu:g}", K=K))
+    if plan.K is None:
+        _err("chddp: warning: the result has no feedback gains (policy.K); only open loop is simulated")
+    report = sim.simulate(problem, plans, disturbance, args.rollouts, args.seed)
+    if args.json:
+        _out(json.dumps(report.to_json(), allow_nan=False))
+    else:
+        _out(report.table())
+    if args.plot is not None:
+        try:
+            sim.plot_report(report, problem, args.plot)
+        except OSError as e:
+            return bad(f"--plot: cannot write {args.plot}: {e.strerror or e}")
+    return EXIT_SOLVED
 
 
 # --------------------------------------------------------------------------------------------
@@ -483,7 +599,7 @@ def main(argv: list[str] | None = None) -> int:
     debug = getattr(args, "debug", False)
     with _signals(), _quiet_libraries():
         try:
-            return {"solve": _solve, "bench": _bench, "compare": _compare}[args.command](args)
+            return {"solve": _solve, "bench": _bench, "simulate": _simulate, "compare": _compare}[args.command](args)
         except KeyboardInterrupt:
             _err("chddp: interrupted")
             return EXIT_SIGINT

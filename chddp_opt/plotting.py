@@ -28,7 +28,7 @@ from matplotlib.patches import Rectangle  # noqa: E402
 
 from .regions import polytope_vertices  # noqa: E402
 
-__all__ = ["plot_solution", "animate_solution", "plot_history",
+__all__ = ["plot_solution", "animate_solution", "plot_history", "plot_rollouts",
            "OBSTACLE_COLOR", "REGION_COLOR", "SEED_COLOR", "START_COLOR", "GOAL_COLOR",
            "BACKGROUND_COLOR", "mode_color"]
 
@@ -520,4 +520,65 @@ def plot_cost_bars(path: str | os.PathLike, groups: Sequence[str], methods: Sequ
     if title:
         ax.set_title(title)
     fig.tight_layout()
+    return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+
+
+# --------------------------------------------------------------------------------------------
+# closed-loop rollouts (chddp simulate --plot)
+# --------------------------------------------------------------------------------------------
+
+ROLLOUT_OK_COLOR = "#2ca02c"        # goal reached, collision free
+ROLLOUT_MISS_COLOR = "#ff7f0e"      # collision free, goal missed
+ROLLOUT_COLLISION_COLOR = "#d62728"  # collided (exact check)
+
+
+def plot_rollouts(path: str | os.PathLike, env_workspace: Workspace, obstacles: Sequence[Any],
+                  panels: Sequence[dict], system: Any = None, *, start=None, goal=None,
+                  title: str = "", panel_size: float = 4.5, dpi: int = 100, max_paths: int = 200) -> str:
+    """Write a PNG with one panel per policy: the rollout spread around the nominal plan.
+
+    panels: dicts with ``title`` (str), ``nominal`` ((T+1, n) planned states, drawn black),
+    ``rollouts`` ((N, T'+1, n) simulated states, thin lines; at most ``max_paths`` drawn),
+    ``success`` and ``collision`` ((N,) bool): a rollout is green when it succeeded, red when it
+    collided (exact check), orange when it missed the goal; its final footprint is outlined in
+    the same colour. start, goal: states (n,) drawn in every panel. Returns the path.
+    """
+    bounds = _bounds(env_workspace)
+    k = max(1, len(panels))
+    w, h = bounds[2] - bounds[0], bounds[3] - bounds[1]
+    fig = Figure(figsize=(panel_size * k, panel_size * h / max(w, 1e-9) + 1.2), dpi=dpi)
+    for i, panel in enumerate(panels or [dict(title="")]):
+        ax = fig.add_subplot(1, k, i + 1)
+        _draw_environment(ax, bounds, obstacles)
+        X = np.asarray(panel.get("rollouts", np.zeros((0, 1, 2))), float)
+        ok = np.asarray(panel.get("success", np.zeros(len(X), bool)), bool)
+        hit = np.asarray(panel.get("collision", np.zeros(len(X), bool)), bool)
+        colors = np.where(hit, ROLLOUT_COLLISION_COLOR, np.where(ok, ROLLOUT_OK_COLOR, ROLLOUT_MISS_COLOR))
+        for j in range(min(len(X), max_paths)):
+            P = _positions(X[j], system)
+            ax.plot(P[:, 0], P[:, 1], color=colors[j], linewidth=0.6, alpha=0.35, zorder=4)
+            if system is not None and hasattr(system, "footprint_world"):
+                _footprint_outline(ax, system, X[j, -1], colors[j], lw=0.5, alpha=0.35, zorder=4)
+        nominal = panel.get("nominal")
+        if nominal is not None and len(nominal):
+            P = _positions(np.asarray(nominal, float), system)
+            ax.plot(P[:, 0], P[:, 1], color="black", linewidth=1.4, zorder=6)
+        for state, color, marker in ((start, START_COLOR, "o"), (goal, GOAL_COLOR, "*")):
+            if state is None:
+                continue
+            state = np.asarray(state, float).reshape(-1)
+            pos = _positions(state[None, :], system)[0] if len(state) > 2 else state[:2]
+            ax.plot(pos[0], pos[1], marker, color=color, markersize=10 if marker == "*" else 7,
+                    markeredgecolor="black", markeredgewidth=0.6, zorder=8)
+        ax.set_title(str(panel.get("title", "")), fontsize=9)
+        if i > 0:
+            ax.set_ylabel("")
+    handles = [Line2D([], [], color="black", linewidth=1.4, label="plan"),
+               Line2D([], [], color=ROLLOUT_OK_COLOR, linewidth=1.2, label="success"),
+               Line2D([], [], color=ROLLOUT_MISS_COLOR, linewidth=1.2, label="goal missed"),
+               Line2D([], [], color=ROLLOUT_COLLISION_COLOR, linewidth=1.2, label="collision")]
+    fig.legend(handles=handles, loc="lower center", ncol=4, fontsize=8, frameon=False)
+    if title:
+        fig.suptitle(title)
+    fig.subplots_adjust(left=0.06, right=0.98, top=0.88 if title else 0.93, bottom=0.2, wspace=0.25)
     return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))

@@ -23,7 +23,7 @@ RANK = {
     "baselines": 9,
     "plotting": 10,
     "bench": 11,
-    "studies": 12, "quality": 12, "compare": 12,
+    "studies": 12, "quality": 12, "compare": 12, "simulate": 12,
     "cli": 13,
 }
 
