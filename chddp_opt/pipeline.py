@@ -2,18 +2,22 @@
 
     problem -> seed paths in distinct homotopy classes (:mod:`chddp_opt.seeds`)
             -> IRIS free-space regions (:mod:`chddp_opt.regions`)
-            -> per seed: stage 1 (:mod:`chddp_opt.stage1`) -> stage 2 (:mod:`chddp_opt.stage2`)
-            -> the best candidate, all kept
+            -> horizon, when the problem gives none (:func:`search_horizon`)
+            -> per seed: stage 1 from several starts (:func:`stage1_portfolio`), stage 2 on the
+               best few mode sequences (:func:`solve_plans`, :mod:`chddp_opt.stage2`)
+            -> a search over the mode sequence of the best plan (:func:`merge_search`)
+            -> the plan with the lowest objective plus switching cost; all plans kept
 
-Every candidate is solved by :func:`solve_candidate` from the same immutable :class:`Context`, so
-its result does not depend on which candidates ran before it.
+What is explored does not depend on the switch cost; only the final choice weighs it, so a
+larger switch cost never gives more switches. Every plan is solved from the same immutable
+:class:`Context`, so it does not depend on which plans ran before it.
 """
 
 from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -177,10 +181,12 @@ class Context:
 
 @dataclass(frozen=True)
 class Candidate:
-    """One seed path carried through both stages.
+    """One plan: a seed path carried through stage 1 and stage 2 (and, for plans of the
+    mode-sequence search, with a changed mode sequence).
 
     origin: which stage's trajectory the candidate returns ("stage 2", or "stage 1" when that
-    trajectory is valid and cheaper); regions: the region set its stage 2 used.
+    trajectory is valid and cheaper); regions: the IRIS region set its stage 2 used (with any
+    separating regions it added); modes_record: the mode-sequence search that produced it.
     """
 
     seed_path: SeedPath
@@ -403,7 +409,7 @@ def solve_candidate_fixed_modes(ctx: Context, seed_path: SeedPath, us: np.ndarra
     """Stage 2 only, from controls us (T, m) under fixed modes (T,) (for example a KDRRT plan).
 
     The candidate's ``stage1`` records the given trajectory (status ``skipped``)."""
-    system, problem = ctx.system, ctx.problem
+    system = ctx.system
     us, modes = np.asarray(us, float), np.asarray(modes, int)
     T = len(modes)
     xs = system.rollout(ctx.x0, us, modes)

@@ -14,7 +14,6 @@ import time
 import numpy as np
 
 from .environment import place_footprint
-from .evaluation import mode_switches, shortest_segment
 from .polish import polish
 from .regions import segment_separating_regions
 

@@ -17,7 +17,6 @@ import itertools
 import math
 from dataclasses import dataclass
 
-import networkx as nx
 import numpy as np
 import shapely
 from shapely import Polygon

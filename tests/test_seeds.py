@@ -7,7 +7,7 @@ import pytest
 import shapely
 
 from chddp_opt.environment import Environment
-from chddp_opt.paths import densify, resample
+from chddp_opt.paths import resample
 from chddp_opt.seeds import SeedPath, homotopy_paths, path_is_free, rrt_path, winding_angles
 
 INFL = 0.3
