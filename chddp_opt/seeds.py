@@ -300,7 +300,7 @@ def rrt_path(env: Environment, start_xy, goal_xy, inflation: float, seed: int = 
     # planner's samplers are created afterwards, so runs with the same seed do repeat.
     # Its info lines are noise for callers; the previous level is restored on return.
     ou.setLogLevel(ou.LogLevel.LOG_NONE)
-    ou.RNG.setSeed(int(seed))
+    ou.RNG.setSeed(int(seed) + 1)  # OMPL ignores seed 0 (it then keeps its current state)
     ou.setLogLevel(ou.LogLevel.LOG_WARN)
     try:
         return _rrt(env, start_xy, goal_xy, inflation, time_limit, ob, og)
