@@ -199,6 +199,7 @@ class Candidate:
     origin: str = "stage 2"
     note: str = ""
     modes_record: StageRecord | None = None  # the mode-sequence search, when it ran
+    start: tuple = ()  # the stage-1 start (switching weight, start) the plan came from
 
     xs = property(lambda self: self.score.xs)
     cost = property(lambda self: self.score.cost)
@@ -234,6 +235,7 @@ class Candidate:
                     cost=_num(self.cost), success=self.success,
                     collision_free=self.collision.collision_free, reached_goal=self.reached_goal,
                     mode_switches=mode_switches(self.modes), origin=self.origin, note=self.note,
+                    start=list(self.start),
                     stages={k: r.to_json() for k, r in self.stages().items()})
 
 
@@ -380,7 +382,7 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
             break
         if plans and ctx.expired():
             break
-        plans.append(_finish(ctx, seed_path, T, e.result, ref))
+        plans.append(replace(_finish(ctx, seed_path, T, e.result, ref), start=e.start))
         if work is not None:
             work["stage2"] = work.get("stage2", 0.0) + plans[-1].stage2.record.seconds
     return plans, entries[0].start
