@@ -237,7 +237,7 @@ def test_formulations_agree_on_the_optimum(small, chddp_small):
 
 
 def test_time_limit_returns_incumbent_with_gap():
-    """A 1-step-per-0.1 s problem that SCIP cannot prove optimal in 0.5 s: it still returns a
+    """A T = 20 problem that SCIP cannot prove optimal in 0.5 s: it still returns a
     scored incumbent, its bound and gap, and the stage says TIME_LIMIT."""
     p = parse_problem(dict(BASE, name="one_obstacle", system_params=dict(modes=8), horizon=20,
                            workspace=[[0, 0], [2, 2]], start=[0.2, 1.0], goal=[1.8, 1.0],
@@ -249,7 +249,8 @@ def test_time_limit_returns_incumbent_with_gap():
     assert d["time_limit"] == 0.5
     assert math.isfinite(d["incumbent"]) and d["gap"] > 0
     assert d["bound"] <= d["incumbent"] + 1e-9
-    assert res.cost == pytest.approx(d["incumbent"], rel=1e-6)
+    # exact when polished; else SCIP's own value, within its cone tolerances
+    assert res.cost == pytest.approx(d["incumbent"], rel=1e-7 if d["polished"] else 1e-5)
     assert res.status in (SolveStatus.SOLVED, SolveStatus.GOAL_NOT_REACHED)  # scored, not trusted
     assert res.collision_free
 

@@ -63,7 +63,7 @@ import shapely
 from pydrake.solvers import MathematicalProgram
 
 from ..environment import Environment
-from ..evaluation import score
+from ..evaluation import score, switch_matrix
 from ..objective import ObjectiveWeights, control_scale
 from ..paths import densify
 from ..problem import Problem
@@ -888,7 +888,7 @@ def solve(problem: Problem, options=None, time_limit: float | None = None, *,
     regions = mo.regions
     affine = is_affine(system) and _jac_fns(system)[3]
 
-    nominal, nominal_note = None, ""
+    nominal, nominal_note = None, "none needed (exact affine dynamics)"
     if not affine:
         how = "chddp" if mo.nominal == "auto" else mo.nominal
         t = time.perf_counter()
@@ -948,7 +948,9 @@ def solve(problem: Problem, options=None, time_limit: float | None = None, *,
         r = failure_result(problem, system, "miqp", seed, timings, SolveStatus.NOT_FOUND, reason, dict(miqp=rec))
         return replace(r, regions=regions)
 
-    sc = score(system, env, x0, goal, tol, sol.us, sol.modes, options.weights)
+    # the switching term is reported beside the cost (SPEC 4); the MIQP minimises the cost alone
+    sc = score(system, env, x0, goal, tol, sol.us, sol.modes, options.weights,
+               switch_cost=switch_matrix(system, getattr(problem, "mode_switch_cost", None)))
     details.update(plan_cost=sol.objective, scored_cost=sc.cost,
                    plan_resim_max_error=float(np.max(np.abs(sc.xs - sol.xs))),
                    region_sequence=sol.region_sequence.tolist())
