@@ -130,7 +130,7 @@ def _parser() -> argparse.ArgumentParser:
 # chddp simulate (closed-loop evaluation, chddp_opt.simulate)
 # --------------------------------------------------------------------------------------------
 
-ROLLOUT_RANGE = (1, 100_000)
+ROLLOUT_RANGE = (1, 10_000)  # states and draws of every rollout are kept: ~1 GB at the top
 
 
 def _rollouts(text: str) -> int:

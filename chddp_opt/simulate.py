@@ -161,6 +161,13 @@ class Disturbance:
     def to_json(self) -> dict:
         return dataclasses.asdict(self)
 
+    def applied(self, system: str) -> dict:
+        """The fields that act on a plant of ``system`` (the others are ignored there)."""
+        names = ["init_pos", "init_angle", "step_pos", "step_angle"] + {
+            "box_pushing": ["speed", "push_angle", "c_scale", "size_scale", "motion_cone_deg"],
+            "dubins_gears": ["speed", "curvature"]}.get(system, [])
+        return {k: getattr(self, k) for k in names}
+
 
 DISTURBANCE_PRESETS: dict[str, Disturbance] = {"default": Disturbance(), "zero": Disturbance.zero()}
 
@@ -483,6 +490,7 @@ class SimulationReport:
     seed: int
     policies: tuple[PolicyStats, ...]
     plans: tuple[Plan, ...] = field(repr=False, default=())
+    system: str = ""
 
     def __getitem__(self, label: str) -> PolicyStats:
         for p in self.policies:
@@ -504,14 +512,18 @@ class SimulationReport:
     def to_json(self) -> dict:
         policies = [dict(p.to_json(), plan=plan.info) for p, plan in zip(self.policies, self.plans)]
         return dict(problem=self.problem, rollouts=self.rollouts, seed=self.seed,
-                    disturbance=self.disturbance.to_json(), policies=policies)
+                    disturbance=self.disturbance.to_json(), applied=list(self.disturbance.applied(self.system)),
+                    policies=policies)
 
     def table(self) -> str:
         """A plain-text table: per policy success, goal and collision rates (95 % Wilson
         intervals) and the median final position error."""
         head = (f"{'policy':<28} {'success':>20} {'goal reached':>20} {'collision':>20} {'pos err med':>12}"
                 "  plan")
-        lines = [f"{self.problem}: {self.rollouts} rollouts, seed {self.seed}", head]
+        applied = self.disturbance.applied(self.system)
+        lines = [f"{self.problem}: {self.rollouts} rollouts, seed {self.seed}; disturbance "
+                 + ", ".join(f"{k}={v:g}" if v is not None else f"{k}=model" for k, v in applied.items()),
+                 head]
 
         def cell(r: dict) -> str:
             lo, hi = r["wilson"]
@@ -555,7 +567,8 @@ def simulate(problem: Problem, plans: Sequence[Plan], disturbance: Disturbance =
             first[i] = -1 if rep.first_collision is None else rep.first_collision
         pos = np.hypot(X[:, -1, ix] - problem.goal[ix], X[:, -1, iy] - problem.goal[iy])
         out.append(PolicyStats(plan.label, reached, collision, err, pos, first, X, plan.K is not None))
-    return SimulationReport(problem.name, disturbance, int(rollouts), int(seed), tuple(out), tuple(plans))
+    return SimulationReport(problem.name, disturbance, int(rollouts), int(seed), tuple(out), tuple(plans),
+                            problem.system)
 
 
 # --------------------------------------------------------------------------------------------

@@ -274,6 +274,7 @@ def test_cli_simulate_table_json_and_plot(written, capsys):
     assert rc == 0, err
     doc = json.loads(out)
     assert doc["rollouts"] == 4 and doc["seed"] == 2 and doc["disturbance"]["speed"] == 0.1
+    assert "c_scale" in doc["applied"] and "curvature" not in doc["applied"]  # box pushing
     labels = [p["policy"] for p in doc["policies"]]
     assert labels == ["closed loop", "open loop", "chddp open loop"]
     # the baseline here is the same plan replayed open loop: same draws, same outcome
@@ -299,6 +300,7 @@ def test_cli_simulate_bad_inputs(written, small, capsys, tmp_path_factory, monke
     _bad(["simulate", written, "--disturbance", "sped=1"], capsys, "sped")
     _bad(["simulate", written, "--disturbance", "speed=-0.1"], capsys, "speed")
     _bad(["simulate", written, "--rollouts", "0"], capsys, "--rollouts")
+    _bad(["simulate", written, "--rollouts", "10001"], capsys, "--rollouts")
     _bad(["simulate", written, "--seed", "-1"], capsys, "--seed")
     _bad(["simulate", written, "--barrier-mu", "nan"], capsys, "--barrier-mu")
     _bad(["simulate", written, "--plot", folder], capsys, "--plot")
