@@ -1,9 +1,14 @@
 """CasADi functions compiled to C once and cached on disk, a cache that heals itself.
 
 Per-knot functions (dynamics, cost and their derivatives) are generated as C, compiled with the
-system C compiler into a shared library named by a hash of the function, and loaded back with
+system C compiler into a shared library named by a hash of the functions, and loaded back with
 ``casadi.external``. A second run finds the library and does not recompile. Mapping over the horizon
 (``Function.map``) happens on the loaded function, so one library serves every horizon length.
+:func:`compile_functions` puts several functions (a knot model's derivatives, rollout step and
+terminal derivatives) in one library: one compiler run per model, and subfunctions they share
+(a cost term called by several of them) are emitted once. Libraries are built at ``-O1``
+(:data:`OPT_FLAGS`): as fast as ``-O2`` at run time on this generated code, and it compiles
+30-50 % faster (SPEC 8; ``chddp_opt.bench.compile_flags`` measures it).
 
 What can go wrong, and what happens then (each at most one warning line, ``CompiledCodeWarning``):
 
@@ -28,26 +33,32 @@ from __future__ import annotations
 import atexit
 import hashlib
 import os
+import re
 import shutil
 import struct
 import subprocess
 import tempfile
 import time
 import warnings
+from collections.abc import Sequence
 from pathlib import Path
 
 import casadi as ca
 import numpy as np
 
-__all__ = ["compile_function", "cache_dir", "writable_folder", "CompiledCodeWarning", "STALE_BUILD_SECONDS"]
+__all__ = ["compile_function", "compile_functions", "library_of", "cache_dir", "writable_folder",
+           "CompiledCodeWarning", "STALE_BUILD_SECONDS", "OPT_FLAGS"]
 
 #: build folders in the cache older than this (seconds) belong to a dead process and are removed
 STALE_BUILD_SECONDS = 3600.0
 #: a compiler taking longer than this (seconds) on one function counts as failed
 COMPILE_TIMEOUT = 600.0
 _BUILD_PREFIX = "tmp-build-"
+#: optimisation flags of every build (``CHDDP_CFLAGS``, space separated, replaces them)
+OPT_FLAGS: tuple[str, ...] = ("-O1",)
 
-_loaded: dict[str, ca.Function] = {}
+_loaded: dict[str, list[ca.Function]] = {}
+_paths: dict[int, tuple[ca.Function, str]] = {}  # id(loaded function) -> (it, its library's path)
 _warned: set[str] = set()
 _fallback: list[Path | None] = []  # [] = not made yet; [None] = none could be made
 
@@ -168,13 +179,37 @@ def _agrees(g: ca.Function, f: ca.Function) -> bool:
         return False
 
 
-def _load(lib: Path, name: str, f: ca.Function) -> ca.Function | None:
-    """The verified function from ``lib``, or None (not loaded, or computes something else)."""
-    try:
-        g = ca.external(name, str(lib))
-    except Exception:  # noqa: BLE001 - casadi raises RuntimeError on any dlopen failure
+def _load(lib: Path, fs: list[ca.Function]) -> list[ca.Function] | None:
+    """The verified functions ``fs`` from ``lib``, or None (not loaded, or any of them computes
+    something else)."""
+    out = []
+    for f in fs:
+        try:
+            g = ca.external(f.name(), str(lib))
+        except Exception:  # noqa: BLE001 - casadi raises RuntimeError on any dlopen failure
+            return None
+        if not _agrees(g, f):
+            return None
+        out.append(g)
+    for g in out:
+        _paths[id(g)] = (g, str(lib))
+    return out
+
+
+def library_of(f: ca.Function) -> str | None:
+    """Path of the shared library the loaded function ``f`` comes from, or None (a CasADi
+    function on the virtual machine). Functions loaded here are looked up; others (``External``
+    functions made elsewhere) are read from their serialised form, which names the library."""
+    hit = _paths.get(id(f))
+    if hit is not None and hit[0] is f:
+        return hit[1]
+    if f.class_name() != "External":
         return None
-    return g if _agrees(g, f) else None
+    s = f.serialize()
+    # CasADi's text serialisation writes each byte as two letters 'a' + nibble, low nibble first
+    raw = bytes(((ord(s[i + 1]) - 97) << 4) | (ord(s[i]) - 97) for i in range(0, len(s) - 1, 2))
+    paths = [p.decode() for p in re.findall(rb"[ -~]{4,}", raw) if p.endswith((b".so", b".dylib", b".dll"))]
+    return paths[-1] if paths else None
 
 
 # --------------------------------------------------------------------------------------------
@@ -202,25 +237,35 @@ def _sweep(folder: Path) -> None:
             pass
 
 
-def _build(f: ca.Function, folder: Path, lib: Path, cc: str) -> ca.Function:
-    """Compile ``f`` in a private folder under ``folder``, verify it, publish it as ``lib``.
+def _flags() -> list[str]:
+    env = os.environ.get("CHDDP_CFLAGS")
+    return env.split() if env else list(OPT_FLAGS)
+
+
+def _build(fs: ca.Function | Sequence[ca.Function], folder: Path, lib: Path, cc: str):
+    """Compile ``fs`` (one function or several, into one library) in a private folder under
+    ``folder``, verify every function, publish the library as ``lib``. Returns the loaded
+    function (or the list, for a list).
 
     Raises OSError when ``folder`` is not writable, _BuildFailed when the compiler fails or its
-    output does not compute ``f``.
+    output does not compute ``fs``.
     """
+    single = isinstance(fs, ca.Function)
+    fs = [fs] if single else list(fs)
     folder.mkdir(parents=True, exist_ok=True)
     _sweep(folder)
     with tempfile.TemporaryDirectory(dir=folder, prefix=_BUILD_PREFIX) as tmp:
         src_name = lib.stem + ".c"
         gen = ca.CodeGenerator(src_name, {"with_header": False})
-        gen.add(f)
+        for f in fs:
+            gen.add(f)
         gen.generate(tmp + os.sep)
         # a unique file name per build: dlopen returns an already-open library by name, so a
         # rebuilt library must not be loaded from the path of a damaged one in this process
         out = Path(tmp) / lib.name
         try:
-            proc = subprocess.run([cc, "-O2", "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / src_name), "-lm"],
-                                  capture_output=True, text=True, timeout=COMPILE_TIMEOUT)
+            proc = subprocess.run([cc, *_flags(), "-fPIC", "-shared", "-o", str(out), str(Path(tmp) / src_name),
+                                   "-lm"], capture_output=True, text=True, timeout=COMPILE_TIMEOUT)
         except (OSError, subprocess.TimeoutExpired) as e:
             raise _BuildFailed(f"{cc} could not run ({type(e).__name__})") from None
         if proc.returncode != 0:
@@ -228,9 +273,9 @@ def _build(f: ca.Function, folder: Path, lib: Path, cc: str) -> ca.Function:
             raise _BuildFailed(f"{cc} failed: {first}")
         if not out.is_file() or not _elf_complete(out):
             raise _BuildFailed(f"{cc} wrote no usable library")
-        g = _load(out, f.name(), f)
-        if g is None:
-            raise _BuildFailed(f"the library {cc} built does not compute {f.name()}")
+        gs = _load(out, fs)
+        if gs is None:
+            raise _BuildFailed(f"the library {cc} built does not compute {', '.join(f.name() for f in fs)}")
         side = Path(tmp) / "sum"
         side.write_text(_digest(out) + "\n")
         for p in (out, side):
@@ -238,7 +283,7 @@ def _build(f: ca.Function, folder: Path, lib: Path, cc: str) -> ca.Function:
         # checksum first, then the library: a reader that sees the library sees its checksum
         os.replace(side, _sidecar(lib))
         os.replace(out, lib)
-    return g
+    return gs[0] if single else gs
 
 
 def _fallback_dir() -> Path | None:
@@ -256,24 +301,38 @@ def _fallback_dir() -> Path | None:
 def compile_function(f: ca.Function) -> ca.Function:
     """Return ``f`` compiled to native code (cached on disk), or ``f`` itself (virtual machine)
     when no working compiler or writable folder exists; see the module docstring."""
-    key = hashlib.sha256(f.serialize().encode()).hexdigest()[:20]
+    return compile_functions([f])[0]
+
+
+def compile_functions(fs: Sequence[ca.Function], name: str | None = None) -> list[ca.Function]:
+    """The functions ``fs`` compiled into one shared library (cached on disk, named ``name``,
+    default the first function's name, plus a hash of all of them), in order; or ``fs``
+    themselves (virtual machine) when no working compiler or writable folder exists. Function
+    names must be distinct. See the module docstring for what happens when something fails."""
+    fs = list(fs)
+    if not fs:
+        return []
+    if len({f.name() for f in fs}) != len(fs):
+        raise ValueError("compile_functions: function names must be distinct")
+    blob = fs[0].serialize() if len(fs) == 1 else "\n".join(f.name() + "=" + f.serialize() for f in fs)
+    key = hashlib.sha256(blob.encode()).hexdigest()[:20]
     if key in _loaded:
-        return _loaded[key]
+        return list(_loaded[key])
     cc = _compiler()
     if cc is None or os.environ.get("CHDDP_NO_COMPILE"):
         _warn_once("no compiler", "chddp_opt: no C compiler found; using CasADi's virtual machine (slower)")
-        _loaded[key] = f
-        return f
+        _loaded[key] = fs
+        return list(fs)
     home = cache_dir()
-    name = f"{f.name()}_{key}.so"
-    lib = home / name
+    lib_name = f"{name or fs[0].name()}_{key}.so"
+    lib = home / lib_name
     if lib.exists():
-        g = _load(lib, f.name(), f) if _intact(lib) else None
-        if g is not None:
-            _loaded[key] = g
-            return g
+        gs = _load(lib, fs) if _intact(lib) else None
+        if gs is not None:
+            _loaded[key] = gs
+            return list(gs)
         _warn_once("damaged", f"chddp_opt: damaged compiled library {lib.name} in {home}; rebuilding it")
-    g, compiler_failed = None, False
+    gs, compiler_failed = None, False
     for folder in (home, None):
         if folder is None:
             folder = _fallback_dir()
@@ -282,7 +341,7 @@ def compile_function(f: ca.Function) -> ca.Function:
             _warn_once("unwritable", f"chddp_opt: cache folder {home} is not writable; "
                                      f"compiling into a temporary folder for this run")
         try:
-            g = _build(f, folder, folder / name, cc)
+            gs = _build(fs, folder, folder / lib_name, cc)
             break
         except OSError:
             continue
@@ -290,13 +349,13 @@ def compile_function(f: ca.Function) -> ca.Function:
             _warn_once("compiler", f"chddp_opt: {e}; using CasADi's virtual machine (slower)")
             compiler_failed = True
             break
-    if g is None:
+    if gs is None:
         if not compiler_failed:
             _warn_once("no folder", "chddp_opt: no writable folder for compiled code; "
                                     "using CasADi's virtual machine (slower)")
-        g = f
-    _loaded[key] = g
-    return g
+        gs = fs
+    _loaded[key] = gs
+    return list(gs)
 
 
 def writable_folder(name: str) -> Path | None:

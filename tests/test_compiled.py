@@ -371,3 +371,71 @@ def test_writable_folder_falls_back_when_the_cache_is_unusable(fresh, monkeypatc
     assert folder is not None and folder.is_dir() and folder.parent == compiled._fallback[0]
     monkeypatch.setattr(compiled, "_fallback", [None])
     assert compiled.writable_folder("logs") is None
+
+
+# --------------------------------------------------------------------------------------------
+# several functions in one library
+# --------------------------------------------------------------------------------------------
+
+def _family() -> list[ca.Function]:
+    x = ca.SX.sym("x", 2)
+    return [ca.Function("fam_a", [x], [ca.sin(x[0]) * x[1]]), ca.Function("fam_b", [x], [x[0] ** 2 - x[1]]),
+            ca.Function("fam_c", [x], [ca.vertcat(ca.exp(x[1]), x[0])])]
+
+
+def test_several_functions_share_one_library_and_each_is_verified(fresh, monkeypatch):
+    fs = _family()
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        gs = compiled.compile_functions(fs, "family")
+    (lib,) = _libs(fresh)
+    assert lib.name.startswith("family_") and compiled._intact(lib)
+    for g, f in zip(gs, fs):
+        assert g is not f and g.name() == f.name()
+        _assert_computes(g, f)
+        assert compiled.library_of(g) is not None
+    assert len({compiled.library_of(g) for g in gs}) == 1
+    assert compiled.library_of(fs[0]) is None  # a function on the virtual machine has none
+    _new_process(monkeypatch)
+    again = compiled.compile_functions(fs, "family")
+    assert _libs(fresh) == [lib] and all(g is not f for g, f in zip(again, fs))  # loaded, not rebuilt
+    with pytest.raises(ValueError, match="distinct"):
+        compiled.compile_functions([fs[0], fs[0]])
+
+
+def test_a_library_computing_one_function_wrongly_is_rebuilt_whole(fresh, monkeypatch):
+    """A shared library whose second function computes something else is damaged: rebuilt."""
+    fs = _family()
+    compiled.compile_functions(fs, "family")
+    (lib,) = _libs(fresh)
+    x = ca.SX.sym("x", 2)
+    wrong = [fs[0], ca.Function("fam_b", [x], [x[0] ** 2 + x[1]]), fs[2]]
+    folder = lib.parent / "other"
+    compiled._build(wrong, folder, folder / lib.name, compiled._compiler())
+    _rewrite(lib, (folder / lib.name).read_bytes())
+    shutil.copy(compiled._sidecar(folder / lib.name), compiled._sidecar(lib))
+    shutil.rmtree(folder)
+    _new_process(monkeypatch)
+    with warnings.catch_warnings(record=True) as w:
+        warnings.simplefilter("always")
+        gs = compiled.compile_functions(fs, "family")
+    assert [str(m.message) for m in w if "damaged" in str(m.message)]
+    for g, f in zip(gs, fs):
+        assert g is not f
+        _assert_computes(g, f)
+
+
+def test_build_flags_come_from_the_environment(fresh, monkeypatch, tmp_path):
+    """-O1 by default (SPEC 8: as fast as -O2 on this code, 30-50 % faster to compile);
+    CHDDP_CFLAGS replaces it."""
+    seen = tmp_path / "args"
+    real = shutil.which("gcc") or shutil.which("cc")
+    if real is None:
+        pytest.skip("needs a real C compiler")
+    monkeypatch.setenv("CC", _script(tmp_path, "cc_log", f'echo "$@" >> {seen}\nexec {real} "$@"\n'))
+    compiled.compile_function(_probe_function("flags_default"))
+    monkeypatch.setenv("CHDDP_CFLAGS", "-O0 -g0")
+    compiled.compile_function(_probe_function("flags_env"))
+    first, second = seen.read_text().splitlines()
+    assert first.split()[0] == "-O1" and "-O2" not in first
+    assert second.split()[:2] == ["-O0", "-g0"]
