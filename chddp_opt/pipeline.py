@@ -34,7 +34,8 @@ from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
 from .systems import HybridSystem
 
 __all__ = ["SolveOptions", "HorizonOptions", "Candidate", "Context", "solve", "solve_candidate",
-           "solve_candidate_fixed_modes", "solve_plans", "solve_from_trajectory", "choose_horizon", "failure_result"]
+           "solve_candidate_fixed_modes", "solve_plans", "solve_from_trajectory", "choose_horizon", "failure_result",
+           "seed_paths", "free_space_regions"]
 
 
 @dataclass(frozen=True)
@@ -549,16 +550,12 @@ def solve_from_trajectory(problem: Problem, xs: np.ndarray, us: np.ndarray, mode
     return _result(problem, system, method, options.seed, candidates, [sp], timings, ctx.switch_cost)
 
 
-def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
-    """Run the CHDDP pipeline on a problem; see the module docstring and SPEC section 2."""
-    t_start = time.perf_counter()
-    timings = dict(regions=0.0, seed=0.0, stage1=0.0, stage2=0.0)
-    system = problem.make_system()
-    env = problem.environment()
+def seed_paths(problem: Problem, system: HybridSystem, env: Environment, options: SolveOptions) -> list[SeedPath]:
+    """The geometric seeds (SPEC 5): k shortest paths in distinct homotopy classes over the
+    obstacles inflated by the circumradius plus ``seed_margin``; OMPL RRT when none is found
+    (then with the smaller ``rrt_retry_margin``). Empty when start and goal are not connected."""
     start, goal = np.asarray(problem.start, float), np.asarray(problem.goal, float)
     ix, iy, _ = system.pose
-
-    t = time.perf_counter()
     inflation = system.circumradius + options.seed_margin
     try:
         seeds = homotopy_paths(env, start[[ix, iy]], goal[[ix, iy]], inflation, k=options.homotopy_classes,
@@ -570,8 +567,27 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
             path = rrt_path(env, start[[ix, iy]], goal[[ix, iy]], infl, seed=options.seed,
                             time_limit=options.rrt_time_limit)
             if path is not None:
-                seeds = [path]
-                break
+                return [path]
+    return seeds
+
+
+def free_space_regions(env: Environment, seeds: list[SeedPath], options: SolveOptions) -> RegionSet:
+    """IRIS regions seeded along the seed paths first (every ``densify_step`` metres), then
+    greedily until ``coverage_target`` (SPEC 5)."""
+    pts = np.vstack([densify(s.points, options.densify_step) for s in seeds])
+    return compute_regions(env, 0.0, seed_points=pts, coverage_target=options.coverage_target,
+                           max_regions=options.max_regions, seed=options.seed, cache_dir=options.cache_dir)
+
+
+def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
+    """Run the CHDDP pipeline on a problem; see the module docstring and SPEC section 2."""
+    t_start = time.perf_counter()
+    timings = dict(regions=0.0, seed=0.0, stage1=0.0, stage2=0.0)
+    system = problem.make_system()
+    env = problem.environment()
+
+    t = time.perf_counter()
+    seeds = seed_paths(problem, system, env, options)
     timings["seed"] = time.perf_counter() - t
     if not seeds:
         timings["total"] = time.perf_counter() - t_start
@@ -581,9 +597,7 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
                               dict(stage1=skipped, stage2=skipped))
 
     t = time.perf_counter()
-    pts = np.vstack([densify(s.points, options.densify_step) for s in seeds])
-    regions = compute_regions(env, 0.0, seed_points=pts, coverage_target=options.coverage_target,
-                              max_regions=options.max_regions, seed=options.seed, cache_dir=options.cache_dir)
+    regions = free_space_regions(env, seeds, options)
     timings["regions"] = time.perf_counter() - t
     deadline = None if options.time_limit is None else t_start + options.time_limit
     ctx = Context(problem, system, env, regions, options, deadline)

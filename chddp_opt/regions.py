@@ -598,8 +598,8 @@ def patch_regions(regions: RegionSet, env: Environment, verts: np.ndarray, seg: 
             continue
         hull, end = None, t + 1
         while end <= T:
-            h = shapely.MultiPoint(verts[t:end + 1].reshape(-1, 2)).convex_hull
-            if h.geom_type != "Polygon" or not box.covers(h) or obstacles.intersects(h):
+            h = shapely.MultiPoint(verts[t:end + 1].reshape(-1, 2)).convex_hull  # a line for a point robot
+            if h.is_empty or not box.covers(h) or obstacles.intersects(h):
                 break
             hull, end = h, end + 1
         region = None if hull is None else separating_region(env, hull)

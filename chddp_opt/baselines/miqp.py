@@ -65,9 +65,8 @@ from pydrake.solvers import MathematicalProgram
 from ..environment import Environment
 from ..evaluation import score, switch_matrix
 from ..objective import ObjectiveWeights, control_scale
-from ..paths import densify
 from ..problem import Problem
-from ..regions import RegionSet, compute_regions, segment_regions
+from ..regions import RegionSet, segment_regions
 from ..result import Result, SolveStatus, StageRecord, StageStatus
 from ..systems import HybridSystem
 from .scip import SCIP_VERSION, solve_with_scip
@@ -825,31 +824,14 @@ def solve_miqp(model: MIQPModel, *, solver: str = "auto", time_limit: float = 30
 # --------------------------------------------------------------------------- the method
 def _regions_and_horizon(problem: Problem, system: HybridSystem, env: Environment, options, T: int | None):
     """Regions and horizon exactly as the pipeline computes them (seed paths -> IRIS)."""
-    from ..pipeline import choose_horizon
-    from ..seeds import homotopy_paths, rrt_path
+    from ..pipeline import choose_horizon, free_space_regions, seed_paths
 
-    start, goal = np.asarray(problem.start, float), np.asarray(problem.goal, float)
-    ix, iy, _ = system.pose
-    inflation = system.circumradius + options.seed_margin
-    try:
-        seeds = homotopy_paths(env, start[[ix, iy]], goal[[ix, iy]], inflation, k=options.homotopy_classes,
-                               max_pops=options.seed_max_pops)
-    except ValueError:
-        seeds = []
-    if not seeds:
-        for infl in (inflation, system.circumradius + options.rrt_retry_margin):
-            path = rrt_path(env, start[[ix, iy]], goal[[ix, iy]], infl, seed=options.seed,
-                            time_limit=options.rrt_time_limit)
-            if path is not None:
-                seeds = [path]
-                break
+    seeds = seed_paths(problem, system, env, options)
     if not seeds:
         return None, None
-    pts = np.vstack([densify(s.points, options.densify_step) for s in seeds])
-    regions = compute_regions(env, 0.0, seed_points=pts, coverage_target=options.coverage_target,
-                              max_regions=options.max_regions, seed=options.seed, cache_dir=options.cache_dir)
+    regions = free_space_regions(env, seeds, options)
     if T is None:
-        T = choose_horizon(system, seeds[0].length, start, options.horizon, options.seed)
+        T = choose_horizon(system, seeds[0].length, np.asarray(problem.start, float), options.horizon, options.seed)
     return regions, T
 
 
