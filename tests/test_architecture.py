@@ -23,8 +23,9 @@ RANK = {
     "baselines": 9,
     "plotting": 10,
     "bench": 11,
-    "studies": 12, "quality": 12, "compare": 12, "simulate": 12,
-    "cli": 13,
+    "quality": 12, "compare": 12, "simulate": 12, "sweep": 12,
+    "studies": 13,  # the paper reproduction runs its jobs through sweep and summarises with compare
+    "cli": 14,
 }
 
 
