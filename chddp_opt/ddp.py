@@ -277,11 +277,11 @@ def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, tmp, no_eq, nshape, ms
 
 
 @nb.njit(cache=True)
-def _backward(ctx, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, lower, upper, a,
+def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, lower, upper, a,
               k, K, free, qp_iter, nshape, mshape):
     """Riccati sweep about (xs (T+1, n), ws (T, m)), fused with the derivatives.
 
-    With ``recompute`` and a native model (ctx[0] != 0, see :class:`~chddp_opt.models.OCPData`)
+    With ``recompute`` and a native model (ctx[0, 0] != 0, see :class:`~chddp_opt.models.OCPData`)
     each knot's derivatives D[t] (row layout of :mod:`chddp_opt.models`) are evaluated just
     before the knot is used (they stay in D for a retry with a larger mu); otherwise D (T, S)
     and DT (1 + n + n*n,) must hold them already. Step bounds are lower - ws, upper - ws.
@@ -291,7 +291,7 @@ def _backward(ctx, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, 
     """
     n, m = len(nshape), len(mshape)  # compile-time constants (see _dims)
     T = D.shape[0]
-    native = recompute and ctx[0] != 0
+    native = recompute and ctx[0, 0] != 0
     if native:
         terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
     o_fx = n
@@ -333,7 +333,7 @@ def _backward(ctx, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, 
     dV1, dV2, step_sum = 0.0, 0.0, 0.0
     for t in range(T - 1, -1, -1):
         if native:
-            knot_diff(ctx, iw, w, argv, resv, xs, ws, params, D, t)
+            knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t)
         row = D[t]
         for i in range(n):
             for j in range(n):
@@ -386,7 +386,7 @@ def _backward(ctx, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, 
         if code != QP_OK:
             if native:  # a retry with a larger mu reuses D: fill the knots not reached
                 for tt in range(t):
-                    knot_diff(ctx, iw, w, argv, resv, xs, ws, params, D, tt)
+                    knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, tt)
             return code, 0.0, 0.0, 0.0
         big = 0.0
         for i in range(m):
@@ -434,7 +434,7 @@ def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
     solving anything; returns seconds per size. Run once after installing (``make install``),
     so that no first solve pays numba's compile (3-4 s per size and 5 s for the rest, more on a
     loaded machine). Stage 1 solves with m = controls + modes, stage 2 with m = controls."""
-    from .models import warm_up as warm_models
+    from .models import kernel_arrays, warm_up as warm_models
 
     warm_models()
     out = {}
@@ -445,10 +445,10 @@ def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
         D = np.zeros((T, n + n * n + n * m + 1 + n + m + n * n + m * n + m * m))
         DT = np.zeros(1 + n + n * n)
         lo, hi = np.full((T, m), -1.0), np.full((T, m), 1.0)
-        z1, zi = np.zeros(1), np.zeros(1, np.int64)
-        _backward(np.zeros(6, np.int64), zi, z1, zi.copy(), zi.copy(), xs, ws, np.zeros((T, 0)), np.zeros(0),
+        _backward(*kernel_arrays(), xs, ws, np.zeros((T, 0)), np.zeros(0),
                   D, DT, False, 1.0, lo, hi, np.zeros(m), np.zeros((T, m)), np.zeros((T, m, n)),
                   np.zeros((T, m), np.bool_), 5, *_dims(n, m))
+        _linear_rollout(D, np.zeros((T, m)), np.zeros((T, m, n)), *_dims(n, m), np.zeros((T + 1, n)))
         out[(n, m)] = time.perf_counter() - t
     return out
 
@@ -477,6 +477,8 @@ REASONS = {
 
 #: stopping rules of :class:`DDPOptions`
 STOP_RULES = ("relative", "expected")
+#: first line-search step rules of :class:`DDPOptions`
+ALPHA_STARTS = ("one", "adaptive")
 
 
 @dataclass(frozen=True)
@@ -497,7 +499,17 @@ class DDPOptions:
             step whose actual decrease is tiny, so it typically saves the last 2-6 iterations.
         tol_cost, tol_step: thresholds of the "relative" rule (1e-7, 1e-4).
         tol_expected: threshold of the "expected" rule (5e-5: BoxFDDP's ``th_stop``).
-        alphas: line-search step sizes, tried in order.
+        alphas: line-search step sizes, tried in order (from the first one the two rules below
+            allow).
+        alpha_start: ``"one"`` (Tassa's iLQG): every line search starts at ``alphas[0]``;
+            ``"adaptive"``: at the largest step not above min(1, 2 x the last accepted step),
+            so that a solve whose steps stay small (a barrier near its walls) does not pay a
+            rejected rollout for every larger step each iteration.
+        fraction_to_boundary: 0 (off), or tau in (0, 1): where the OCP declares slacks
+            (:attr:`~chddp_opt.models.OCP.slack`, kept positive by a barrier in its cost), the
+            line search starts at or below tau times the largest step that keeps every slack
+            positive along the first-order (linearised) rollout, the fraction-to-boundary rule
+            of interior-point methods; trials above it would mostly leave the barrier's domain.
         mu_init, mu_factor, mu_min, mu_max: regularisation ``Quu + mu I`` and its schedule.
         armijo: accept a step when actual / expected decrease exceeds this.
         qp_iter: active-set changes allowed in the per-knot QP (more is a failure, which raises mu).
@@ -510,6 +522,8 @@ class DDPOptions:
     tol_step: float = 1e-4
     tol_expected: float = 5e-5
     alphas: tuple[float, ...] = tuple(10.0 ** np.linspace(0, -3, 11))
+    alpha_start: str = "one"
+    fraction_to_boundary: float = 0.0
     mu_init: float = 1.0
     mu_factor: float = 1.6
     mu_min: float = 1e-6
@@ -529,13 +543,17 @@ class DDPOptions:
             raise ValueError("mu_min, mu_max, mu_factor: need 0 < mu_min <= mu_max and mu_factor > 1")
         if not self.alphas or any(not 0 < a <= 1 for a in self.alphas):
             raise ValueError("alphas: need a non-empty sequence of steps in (0, 1]")
+        if self.alpha_start not in ALPHA_STARTS:
+            raise ValueError(f"alpha_start: must be one of {', '.join(ALPHA_STARTS)}, got {self.alpha_start!r}")
+        if not 0 <= self.fraction_to_boundary < 1:
+            raise ValueError(f"fraction_to_boundary: must be in [0, 1), got {self.fraction_to_boundary}")
 
 
 @dataclass(frozen=True)
 class IterationInfo:
     """One DDP iteration: cost after it, accepted step alpha (0 if none), mu after it, the
-    backward pass's step norm and the expected decrease of the accepted step
-    (-(alpha dV1 + alpha^2 dV2); 0 if none)."""
+    backward pass's step norm, the expected decrease of the accepted step
+    (-(alpha dV1 + alpha^2 dV2); 0 if none) and the line-search rollouts it made."""
 
     iteration: int
     cost: float
@@ -544,6 +562,7 @@ class IterationInfo:
     step_norm: float
     expected: float
     accepted: bool
+    trials: int = 0
 
 
 @dataclass(frozen=True, eq=False)
@@ -559,7 +578,8 @@ class DDPResult:
             that pass); they are None when that pass failed (no gains are ever mixed from two
             trajectories).
         cost: total cost; cost_terms: per named term (also computed on first access);
-        iterations: outer iterations (backward passes, not counting mu retries); history.
+        iterations: outer iterations (backward passes, not counting mu retries); history;
+        rollouts: line-search rollouts (trials) over the whole solve.
     """
 
     status: Status
@@ -570,6 +590,7 @@ class DDPResult:
     seconds: float
     reason: str = ""
     history: tuple[IterationInfo, ...] = field(repr=False, default=())
+    rollouts: int = 0
     _gains_fn: Callable | None = field(repr=False, default=None)
     _terms_fn: Callable | None = field(repr=False, default=None)
 
@@ -642,9 +663,64 @@ def _backward_pass(data: OCPData, xs: np.ndarray, ws: np.ndarray, recompute: boo
     """One backward pass about (xs, ws) (derivatives too when ``recompute``); see _backward."""
     if recompute and not data.native:
         data.derivatives(xs, ws)
-    return _backward(data.ctx, data.iw, data.w, data.argv, data.resv, xs, ws, data.params,
+    return _backward(data.ctx, data.index, data.iw, data.w, data.argv, data.resv, xs, ws, data.params,
                      data.terminal_params, data.D, data.DT, recompute, mu, data.lower, data.upper, a,
                      k, K, free, qp_iter, *_dims(data.ocp.model.n, data.ocp.model.m))
+
+
+def _steps(alphas: tuple[float, ...], limit: float) -> tuple[float, ...]:
+    """The line search's steps not above ``limit`` (the smallest step when none is)."""
+    out = tuple(a for a in alphas if a <= limit * (1 + 1e-12))
+    return out or (alphas[-1],)
+
+
+@nb.njit(cache=True)
+def _linear_rollout(D, k, K, nshape, mshape, dx):
+    """First-order change of the states per unit step: dx[0] = 0, dw_t = k_t + K_t dx_t,
+    dx_{t+1} = f_x dx_t + f_w dw_t (D: knot derivatives, module layout of chddp_opt.models; the
+    forward pass is x(alpha) = x + alpha dx + O(alpha^2), clamping ignored). dx (T+1, n)."""
+    n, m = len(nshape), len(mshape)
+    T = D.shape[0]
+    o_fx = n
+    o_fw = o_fx + n * n
+    dw = np.empty(m)
+    for i in range(n):
+        dx[0, i] = 0.0
+    for t in range(T):
+        row = D[t]
+        for r in range(m):
+            s = k[t, r]
+            for c in range(n):
+                s += K[t, r, c] * dx[t, c]
+            dw[r] = s
+        for i in range(n):
+            s = 0.0
+            for j in range(n):
+                s += row[o_fx + i * n + j] * dx[t, j]
+            for j in range(m):
+                s += row[o_fw + i * m + j] * dw[j]
+            dx[t + 1, i] = s
+
+
+def _boundary_step(data: OCPData, xs: np.ndarray, k: np.ndarray, K: np.ndarray, tau: float) -> float:
+    """tau times the largest step alpha with slack(xs + alpha dx) > 0 to first order (dx: the
+    linearised rollout; the slacks' directional derivatives by a forward difference), or 1.
+
+    D must hold the derivatives about xs (the backward pass just made them)."""
+    ocp = data.ocp
+    n, m = ocp.model.n, ocp.model.m
+    dx = np.empty_like(xs)
+    _linear_rollout(data.D, k, K, *_dims(n, m), dx)
+    size = float(np.max(np.abs(dx))) if dx.size else 0.0
+    if not np.isfinite(size) or size == 0.0:
+        return 1.0
+    eps = 1e-7 / size * max(1.0, float(np.max(np.abs(xs))))
+    s0 = np.asarray(ocp.slack(xs), float)
+    ds = (np.asarray(ocp.slack(xs + eps * dx), float) - s0) / eps
+    shrinking = (ds < 0) & (s0 > 0)
+    if not shrinking.any():
+        return 1.0
+    return float(min(1.0, tau * np.min(s0[shrinking] / -ds[shrinking])))
 
 
 def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
@@ -669,6 +745,8 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
     free = np.zeros((T, m), np.bool_)
     mu, dmu = options.mu_init, 1.0
     expected_rule = options.stop == "expected"
+    adaptive = options.alpha_start == "adaptive"
+    last_alpha, rollouts = 1.0, 0
     history: list[IterationInfo] = []
     status = Status.MAX_ITERATIONS
     it = 0
@@ -693,8 +771,15 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
             _notify(options, history, IterationInfo(it, cost, 0.0, mu, step_norm, 0.0, False))
             break
         accepted = False
-        for alpha in options.alphas:
+        limit = 1.0
+        if adaptive:
+            limit = min(1.0, 2.0 * last_alpha)
+        if options.fraction_to_boundary > 0 and ocp.slack is not None:
+            limit = min(limit, _boundary_step(data, xs, k, K, options.fraction_to_boundary))
+        trials = 0
+        for alpha in _steps(options.alphas, limit):
             xn, wn, cn = data.rollout(xs, ws, k, K, alpha)
+            trials += 1
             expected = -(alpha * dV1 + alpha * alpha * dV2)
             if not np.isfinite(cn):
                 continue
@@ -702,20 +787,22 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
             if ratio > options.armijo and (accept is None or accept(xn, wn)):
                 accepted = True
                 break
+        rollouts += trials
         if accepted:
             improvement = cost - cn
             xs, ws = xn, wn
             prev, cost = cost, cn
             dmu = min(dmu / options.mu_factor, 1.0 / options.mu_factor)
             mu = mu * dmu if mu * dmu > options.mu_min else 0.0
-            _notify(options, history, IterationInfo(it, cost, alpha, mu, step_norm, expected, True))
+            last_alpha = alpha
+            _notify(options, history, IterationInfo(it, cost, alpha, mu, step_norm, expected, True, trials))
             if not expected_rule and improvement < options.tol_cost * max(abs(prev), 1e-12):
                 status = Status.CONVERGED
                 break
         else:
             dmu = max(dmu * options.mu_factor, options.mu_factor)
             mu = max(mu * dmu, options.mu_min)
-            _notify(options, history, IterationInfo(it, cost, 0.0, mu, step_norm, 0.0, False))
+            _notify(options, history, IterationInfo(it, cost, 0.0, mu, step_norm, 0.0, False, trials))
         if expected_rule and -(dV1 + dV2) < options.tol_expected:
             status = Status.CONVERGED
             break
@@ -727,6 +814,7 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
     mu_min = options.mu_min
     return DDPResult(status=status, xs=xs, ws=ws, cost=cost, iterations=it,
                      seconds=time.perf_counter() - t0, reason=REASONS[status], history=tuple(history),
+                     rollouts=rollouts,
                      _gains_fn=lambda: final_gains(data, xs, ws, a, mu_min, options),
                      _terms_fn=lambda: ocp.cost_terms(xs, ws))
 

@@ -3,11 +3,22 @@
 A :class:`KnotModel` is built once from CasADi expressions in the state ``x`` (n), the DDP control
 ``w`` (m: the system control ``u``, plus the relaxed modes ``p`` in stage 1) and per-knot
 parameters ``r`` (reference states, weights, the fixed mode in stage 2). It derives every
-derivative DDP needs and compiles them to C (cached on disk, see :mod:`chddp_opt.compiled`). Over a
-horizon the compiled C functions are called knot by knot from numba kernels (``knot_diff``,
-``native_rollout``: no CasADi virtual machine in the loop, one library for every horizon); where
-a function is not a loaded library (no compiler) the CasADi functions are mapped over the horizon
-(``Function.map`` / ``mapaccum``) instead, with the same results.
+derivative DDP needs and compiles them to C (cached on disk, see :mod:`chddp_opt.compiled`) the
+first time a solve needs them: derivatives, rollout step and terminal derivatives of a model go
+into one library (one compiler run), the named cost terms into a second, smaller one compiled
+when a result first reports them (a model used only to score trajectories compiles only that
+one). Over a horizon the compiled C functions are called knot
+by knot from numba kernels (``knot_diff``, ``native_rollout``: no CasADi virtual machine in the
+loop, one library for every horizon); where a function is not a loaded library (no compiler)
+the CasADi functions are mapped over the horizon (``Function.map`` / ``mapaccum``) instead, with
+the same results.
+
+Several models with one layout can share a problem: ``OCP(models=..., model_index=...)`` picks
+knot t's model (the native kernels call its functions; :func:`build_models` makes a family, e.g.
+one model per mode with only that mode's dynamics, in one library). A cost term that is a sum of
+calls of one function of the state (:class:`CallTerm`, e.g. a barrier per chunk of region
+faces) is compiled once however many calls use it, with its own derivatives, and calls that are
+switched off by the parameters (padded rows) are skipped at run time.
 
 Per-knot derivative row layout (``KnotModel.diff``, one row of length ``S`` per knot):
 ``f (n) | f_x (n*n) | f_w (n*m) | l (1) | l_x (n) | l_w (m) | l_xx (n*n) | l_wx (m*n) | l_ww (m*m)``,
@@ -19,9 +30,9 @@ solve are an :class:`OCPData` made by :meth:`OCP.create_data`, owned by that sol
 from __future__ import annotations
 
 import ctypes
-import re
 import threading
 import warnings
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import casadi as ca
@@ -31,7 +42,7 @@ from llvmlite import ir
 from numba import types
 from numba.extending import intrinsic
 
-from .compiled import compile_function
+from .compiled import compile_functions, library_of
 
 
 def row_major(J: ca.SX) -> ca.SX:
@@ -73,36 +84,42 @@ def _addr(a) -> np.int64:
 
 
 @nb.njit(cache=True)
-def knot_diff(ctx, iw, w, argv, resv, xs, ws, params, D, t) -> int:
-    """D[t] = diff(xs[t], ws[t], params[t]) through the compiled library.
+def knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t) -> int:
+    """D[t] = diff(xs[t], ws[t], params[t]) through knot t's compiled library.
 
-    ctx: int64 [diff address, mem, step address, mem, terminal address, mem] (OCPData.ctx).
+    ctx: int64 (K, 6), one row per model [diff address, mem, step address, mem, terminal
+    address, mem] (OCPData.ctx); index: int64 (T,), knot t's row of ctx.
     """
     n, m, nr, S = xs.shape[1], ws.shape[1], params.shape[1], D.shape[1]
+    c = index[t]
     argv[0] = _addr(xs) + 8 * n * t
     argv[1] = _addr(ws) + 8 * m * t
     argv[2] = _addr(params) + 8 * nr * t
     resv[0] = _addr(D) + 8 * S * t
-    return _ccall(ctx[0], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[1])
+    return _ccall(ctx[c, 0], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[c, 1])
 
 
 @nb.njit(cache=True)
 def terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT) -> int:
-    """DT = terminal_diff(xs[-1], rT) through the compiled library."""
+    """DT = terminal_diff(xs[-1], rT) through the first model's library (the terminal cost does
+    not depend on which model a knot uses)."""
     n = xs.shape[1]
     argv[0] = _addr(xs) + 8 * n * (xs.shape[0] - 1)
     argv[1] = _addr(rT)
     resv[0] = _addr(DT)
-    return _ccall(ctx[4], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[5])
+    return _ccall(ctx[0, 4], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[0, 5])
 
 
 @nb.njit(cache=True)
-def native_rollout(ctx, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower, upper, params, rT,
+def native_rollout(ctx, index, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower, upper, params, rT,
                    xs, ws, lbuf, DT) -> float:
-    """Closed-loop rollout through the compiled step and terminal functions (ctx: see knot_diff).
+    """Closed-loop rollout through the compiled step and terminal functions (ctx, index: see
+    knot_diff).
 
     Writes xs (T+1, n) and ws (T, m); returns the total cost (inf when not finite). alpha: (1,);
-    lbuf: (1,) scratch for a knot's cost; DT: terminal-derivative scratch.
+    lbuf: (1,) scratch for a knot's cost; DT: terminal-derivative scratch. A knot whose cost is
+    not finite (a barrier left its region) ends the rollout: the cost is inf whatever follows,
+    and the rest of xs and ws is set to NaN.
     """
     T, n = ws.shape[0], xs.shape[1]
     m, nr = ws.shape[1], params.shape[1]
@@ -111,6 +128,7 @@ def native_rollout(ctx, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower, upper
     pa, pr, pi, pw = _addr(argv), _addr(resv), _addr(iw), _addr(w)
     total = 0.0
     for t in range(T):
+        c = index[t]
         argv[0] = _addr(xs) + 8 * n * t
         argv[1] = _addr(xb) + 8 * n * t
         argv[2] = _addr(wb) + 8 * m * t
@@ -123,8 +141,16 @@ def native_rollout(ctx, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower, upper
         resv[0] = _addr(xs) + 8 * n * (t + 1)
         resv[1] = _addr(ws) + 8 * m * t
         resv[2] = _addr(lbuf)
-        _ccall(ctx[2], pa, pr, pi, pw, ctx[3])
+        _ccall(ctx[c, 2], pa, pr, pi, pw, ctx[c, 3])
         total += lbuf[0]
+        if not np.isfinite(total):
+            for tt in range(t + 1, T + 1):
+                for i in range(n):
+                    xs[tt, i] = np.nan
+            for tt in range(t + 1, T):
+                for i in range(m):
+                    ws[tt, i] = np.nan
+            return np.inf
     terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
     total += DT[0]
     if not np.isfinite(total):
@@ -136,41 +162,50 @@ def native_rollout(ctx, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower, upper
 
 
 @nb.njit(cache=True)
-def native_derivatives(ctx, iw, w, argv, resv, xs, ws, params, rT, D, DT) -> None:
+def native_derivatives(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT) -> None:
     """All knot derivatives D (T, S) and the terminal ones DT about (xs (T+1, n), ws (T, m))."""
     for t in range(ws.shape[0]):
-        knot_diff(ctx, iw, w, argv, resv, xs, ws, params, D, t)
+        knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t)
     terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
+
+
+@nb.njit(cache=True)
+def native_terms(fp, mem, iw, w, argv, resv, xs, ws, params, out):
+    """out[t] = terms(xs[t], ws[t], params[t]) through the compiled library (fp: address, mem:
+    its memory id); returns out (T, n_terms)."""
+    n, m, nr, S = xs.shape[1], ws.shape[1], params.shape[1], out.shape[1]
+    for t in range(ws.shape[0]):
+        argv[0] = _addr(xs) + 8 * n * t
+        argv[1] = _addr(ws) + 8 * m * t
+        argv[2] = _addr(params) + 8 * nr * t
+        resv[0] = _addr(out) + 8 * S * t
+        _ccall(fp, _addr(argv), _addr(resv), _addr(iw), _addr(w), mem)
+    return out
+
+
+def kernel_arrays() -> tuple:
+    """Dummy (ctx, index, iw, w, argv, resv) with the types OCPData passes (for warm-ups)."""
+    return (np.zeros((1, 6), np.int64), np.zeros(0, np.int64), np.zeros(1, np.int64), np.zeros(1),
+            np.zeros(1, np.int64), np.zeros(1, np.int64))
 
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the knot-call kernels: their types do not depend on
     the model, so one call serves every model."""
     n, m = 1, 1
-    ctx = np.zeros(6, np.int64)
-    iw, w, argv, resv = np.zeros(1, np.int64), np.zeros(1), np.zeros(1, np.int64), np.zeros(1, np.int64)
+    ctx, index, iw, w, argv, resv = kernel_arrays()
     xs, ws, params = np.zeros((1, n)), np.zeros((0, m)), np.zeros((0, 0))
     # compiled for the argument types only (never run: there is no function at address 0)
-    for f, args in ((native_rollout, (ctx, iw, w, argv, resv, np.zeros(n), xs, ws, np.zeros((0, m)),
+    for f, args in ((native_rollout, (ctx, index, iw, w, argv, resv, np.zeros(n), xs, ws, np.zeros((0, m)),
                                       np.zeros((0, m, n)), np.zeros(1), ws.copy(), ws.copy(), params,
                                       np.zeros(0), xs.copy(), ws.copy(), np.zeros(1), np.zeros(3))),
-                    (native_derivatives, (ctx, iw, w, argv, resv, xs, ws, params, np.zeros(0),
+                    (native_derivatives, (ctx, index, iw, w, argv, resv, xs, ws, params, np.zeros(0),
                                           np.zeros((0, 3)), np.zeros(3))),
-                    (knot_diff, (ctx, iw, w, argv, resv, xs, ws, params, np.zeros((0, 3)), 0))):
+                    (knot_diff, (ctx, index, iw, w, argv, resv, xs, ws, params, np.zeros((0, 3)), 0))):
         f.compile(tuple(nb.typeof(a) for a in args))
     terminal_diff.compile(tuple(nb.typeof(a) for a in (ctx, iw, w, argv, resv, xs, np.zeros(0), np.zeros(3))))
-
-
-def _library_path(f: ca.Function) -> str | None:
-    """Path of the shared library an External CasADi function was loaded from (its serialised
-    form names it), or None."""
-    if f.class_name() != "External":
-        return None
-    s = f.serialize()
-    # CasADi's text serialisation writes each byte as two letters 'a' + nibble, low nibble first
-    raw = bytes(((ord(s[i + 1]) - 97) << 4) | (ord(s[i]) - 97) for i in range(0, len(s) - 1, 2))
-    paths = [p.decode() for p in re.findall(rb"[ -~]{4,}", raw) if p.endswith((b".so", b".dylib", b".dll"))]
-    return paths[-1] if paths else None
+    native_terms.compile(tuple(nb.typeof(a) for a in (np.int64(0), np.int64(0), iw, w, argv, resv, xs, ws, params,
+                                                       np.zeros((0, 1)))))
 
 
 @dataclass(frozen=True)
@@ -189,7 +224,7 @@ class NativeFunction:
 def native_function(f: ca.Function) -> NativeFunction | None:
     """The C entry point of a loaded CasADi library function, or None (virtual machine, or the
     library cannot be opened by ctypes: then callers use the CasADi function)."""
-    path = _library_path(f)
+    path = library_of(f)
     if path is None:
         return None
     try:
@@ -211,9 +246,39 @@ def native_function(f: ca.Function) -> NativeFunction | None:
                           max(int(sizes[3]), f.sz_w()), lib)
 
 
+class _Library:
+    """Source functions compiled together into one library the first time any is needed
+    (:func:`chddp_opt.compiled.compile_functions`); thread-safe."""
+
+    def __init__(self, name: str, sources: list[ca.Function]):
+        self.name = name
+        self.sources = list(sources)
+        self._out: list[ca.Function] | None = None
+        self._lock = threading.Lock()
+
+    @property
+    def compiled(self) -> bool:
+        return self._out is not None
+
+    def functions(self) -> list[ca.Function]:
+        if self._out is None:
+            with self._lock:
+                if self._out is None:
+                    self._out = compile_functions(self.sources, self.name)
+        return self._out
+
+
 @dataclass(frozen=True, eq=False)
 class KnotModel:
-    """Compiled knot functions; see the module docstring for the derivative layout."""
+    """Compiled knot functions; see the module docstring for the derivative layout.
+
+    Every function is compiled (with the rest of its library: ``library`` for diff, step and
+    terminal_diff, ``terms_library`` for the two terms functions) on first access; the models of
+    one family share both libraries (their terms are the same functions). Signatures:
+    diff (x, w, r) -> (S,); step (x, xb, wb, k, K_rowmajor, alpha, lo, hi, r) -> (x_next, w, l);
+    terms (x, w, r) -> (n_terms,); terminal_diff (x, rT) -> (1 + n + n*n,);
+    terminal_terms (x, rT) -> (n_terminal_terms,).
+    """
 
     name: str
     n: int
@@ -223,11 +288,9 @@ class KnotModel:
     term_names: tuple[str, ...]
     terminal_term_names: tuple[str, ...]
     simplex: tuple[int, int] | None  # [start, stop) of w on the probability simplex
-    diff: ca.Function  # (x, w, r) -> (S,)
-    step: ca.Function  # (x, xb, wb, k, K_rowmajor, alpha, lo, hi, r) -> (x_next, w, l)
-    terms: ca.Function  # (x, w, r) -> (n_terms,)
-    terminal_diff: ca.Function  # (x, rT) -> (1 + n + n*n,)
-    terminal_terms: ca.Function  # (x, rT) -> (n_terminal_terms,)
+    library: _Library = field(repr=False)
+    terms_library: _Library = field(repr=False)
+    slots: tuple[int, int, int] = (0, 1, 2)  # (diff, step, terminal_diff) in library
     offsets: dict = field(default_factory=dict)
 
     _maps: dict = field(default_factory=dict, repr=False)  # (kind, T) -> mapped Function
@@ -236,6 +299,49 @@ class KnotModel:
     @property
     def size(self) -> int:
         return self.offsets["end"]
+
+    @property
+    def diff(self) -> ca.Function:
+        return self.library.functions()[self.slots[0]]
+
+    @property
+    def step(self) -> ca.Function:
+        return self.library.functions()[self.slots[1]]
+
+    @property
+    def terminal_diff(self) -> ca.Function:
+        return self.library.functions()[self.slots[2]]
+
+    @property
+    def terms(self) -> ca.Function:
+        return self.terms_library.functions()[0]
+
+    @property
+    def terminal_terms(self) -> ca.Function:
+        return self.terms_library.functions()[1]
+
+    @property
+    def sources(self) -> tuple[ca.Function, ...]:
+        """(diff, step, terminal_diff, terms, terminal_terms) before compilation (CasADi's
+        virtual machine)."""
+        src = self.library.sources
+        return (*(src[i] for i in self.slots), *self.terms_library.sources)
+
+    def native_terms(self) -> NativeFunction | None:
+        """C entry point of ``terms`` (None: not a loaded library)."""
+        with self._lock:
+            if "native_terms" in self._maps:
+                return self._maps["native_terms"]
+        fn = None if FORCE_CASADI_MAPS else native_function(self.terms)
+        with self._lock:
+            return self._maps.setdefault("native_terms", fn)
+
+    def same_layout(self, other: "KnotModel") -> bool:
+        """Both models take the same x, w, r, rT and write the same derivative rows."""
+        return ((self.n, self.m, self.nr, self.nr_terminal, self.simplex, self.offsets, self.term_names,
+                 self.terminal_term_names)
+                == (other.n, other.m, other.nr, other.nr_terminal, other.simplex, other.offsets,
+                    other.term_names, other.terminal_term_names))
 
     def _mapped(self, kind: str, T: int) -> ca.Function:
         key = (kind, T)
@@ -260,9 +366,11 @@ class KnotModel:
         """C entry points of (diff, step, terminal_diff), checked once against CasADi's own
         evaluation on a fixed input; None when any is not a loaded library (see ``_ccall``)."""
         with self._lock:
-            if "native" not in self._maps:
-                self._maps["native"] = _native_triple(self)
-            return self._maps["native"]
+            if "native" in self._maps:
+                return self._maps["native"]
+        fns = _native_triple(self)  # outside the lock: it compiles the library on first use
+        with self._lock:
+            return self._maps.setdefault("native", fns)
 
 
 #: set by tests (or a user hunting a suspected native-call problem) to force CasADi's mapped
@@ -279,9 +387,9 @@ def _native_triple(md: "KnotModel"):
     T, n, m, nr = 1, md.n, md.m, md.nr
     xs, ws = rng.uniform(-0.9, 0.9, (2, n)), rng.uniform(0.05, 0.3, (T, m))
     params, rT = rng.uniform(0.1, 0.9, (T, nr)), rng.uniform(0.1, 0.9, md.nr_terminal)
-    ctx, iw, w, argv, resv = _work_arrays(fns)
+    ctx, iw, w, argv, resv = _work_arrays([fns])
     D, DT = np.zeros((T, md.size)), np.zeros(1 + n + n * n)
-    knot_diff(ctx, iw, w, argv, resv, xs, ws, params, D, 0)
+    knot_diff(ctx, np.zeros(T, np.int64), iw, w, argv, resv, xs, ws, params, D, 0)
     terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
     want = np.asarray(md.diff(xs[0], ws[0], params[0])).ravel()
     want_T = np.asarray(md.terminal_diff(xs[1], rT)).ravel()
@@ -295,9 +403,11 @@ def _native_triple(md: "KnotModel"):
     return fns
 
 
-def _work_arrays(fns) -> tuple[np.ndarray, ...]:
-    """ctx (6,) int64 and the work arrays iw, w, argv, resv shared by the three functions."""
-    ctx = np.array([v for f in fns for v in (f.address, f.mem)], np.int64)
+def _work_arrays(triples) -> tuple[np.ndarray, ...]:
+    """ctx (K, 6) int64, one row per (diff, step, terminal) triple, and the work arrays iw, w,
+    argv, resv shared by all their functions."""
+    fns = [f for t in triples for f in t]
+    ctx = np.array([[v for f in t for v in (f.address, f.mem)] for t in triples], np.int64).reshape(-1, 6)
     iw = np.zeros(max(1, *(f.sz_iw for f in fns)), np.int64)
     w = np.zeros(max(1, *(f.sz_w for f in fns)))
     argv = np.zeros(max(f.sz_arg for f in fns), np.int64)
@@ -305,39 +415,162 @@ def _work_arrays(fns) -> tuple[np.ndarray, ...]:
     return ctx, iw, w, argv, resv
 
 
-def build_model(name: str, x: ca.SX, w: ca.SX, r: ca.SX, f: ca.SX, running: dict[str, ca.SX],
-                rT: ca.SX, terminal: dict[str, ca.SX], simplex: tuple[int, int] | None = None,
-                linearised: tuple[str, ...] = ()) -> KnotModel:
-    """Derive and compile a knot model.
+# ----------------------------------------------------------------------------------------------
+# building models
 
-    Args:
-        x, w, r: SX symbols (n,), (m,), (nr,).
-        f: next state (n,) in (x, w, r).
-        running: named running-cost terms, scalars in (x, w, r).
-        rT: terminal parameter symbol; terminal: named terminal-cost terms in (x, rT).
-        simplex: slice of w constrained to the probability simplex (projected in the rollout).
-        linearised: running terms whose Hessian is left out (concave terms such as the mode
-            sparsity: their linearisation bounds them from above, so the DDP model stays convex
-            and a step that decreases the model decreases the cost, as in majorise-minimise).
+
+@dataclass(frozen=True, eq=False)
+class CallTerm:
+    """A cost term ``sum_i [active_i != 0] g(x, q_i)``: calls of one function of the state.
+
+    In the compiled diff and step functions g and its derivatives are emitted once however many
+    calls use them (a long straight-line function per knot costs the C compiler time that grows
+    faster than its length), and a call whose ``active_i`` is 0 is skipped at run time; it must
+    then contribute 0 (padded region rows, a weight of 0). The named ``terms`` inline every call.
+
+    Attributes:
+        g: SX Function (x (n,), q (nq,)) -> scalar.
+        qs: per call, an SX (nq,) in the knot parameters (r; rT for a terminal term).
+        active: per call, an SX scalar in the same parameters (0: skipped), or None (always on).
+        g_diff: SX Function (x, q) -> (value, gradient (n,), Hessian (n*n, row-major)), exact
+            derivatives written by hand where automatic differentiation makes long code; default
+            (None): derived from g.
     """
+
+    g: ca.Function
+    qs: tuple
+    active: tuple | None = None
+    g_diff: ca.Function | None = None
+
+    def __post_init__(self):
+        if self.active is not None and len(self.active) != len(self.qs):
+            raise ValueError("CallTerm: one active flag per call")
+
+    def expr(self, x: ca.SX) -> ca.SX:
+        """The term in x and the parameters, every call inlined (SX)."""
+        out = ca.SX(0)
+        for i, q in enumerate(self.qs):
+            v = self.g(x, q)
+            out += v if self.active is None else ca.if_else(self.active[i] != 0, v, 0)
+        return out
+
+    def derivatives(self) -> ca.Function:
+        if self.g_diff is not None:
+            return self.g_diff
+        x = ca.SX.sym("x", self.g.numel_in(0))
+        q = ca.SX.sym("q", self.g.numel_in(1))
+        v = self.g(x, q)
+        gx = ca.gradient(v, x)
+        return ca.Function(f"{self.g.name()}_d", [x, q], [v, gx, row_major(ca.jacobian(gx, x))])
+
+
+def _split(terms: dict) -> tuple[dict, dict]:
+    return ({k: v for k, v in terms.items() if not isinstance(v, CallTerm)},
+            {k: v for k, v in terms.items() if isinstance(v, CallTerm)})
+
+
+_CONDITIONALS: dict[int, tuple] = {}  # id(CallTerm.g) -> (g, value call, derivative call)
+_CONDITIONALS_LOCK = threading.Lock()
+
+
+def _conditional(ct: CallTerm) -> tuple[ca.Function, ca.Function]:
+    """(value, derivatives) of ct's function as conditional calls (index 0: zero, skipped; else
+    evaluated), the same Function objects for every CallTerm of one g: code generation emits a
+    function once per library however many callers (running and terminal terms, every model of
+    a family) use it."""
+    with _CONDITIONALS_LOCK:
+        hit = _CONDITIONALS.get(id(ct.g))
+        if hit is not None and hit[0] is ct.g and hit[1] is ct.g_diff:
+            return hit[2], hit[3]
+        g = ct.g
+        n, nq = g.numel_in(0), g.numel_in(1)
+        x, q = ca.SX.sym("x", n), ca.SX.sym("q", nq)
+        name = g.name()
+        dense = ca.Function(f"{name}_v", [x, q], [ca.densify(g(x, q))])
+        zero = ca.Function(f"{name}_v0", [x, q], [ca.DM.zeros(1, 1)])
+        d = ct.derivatives()
+        dv = ca.Function(f"{name}_dd", [x, q], [ca.densify(o) for o in d(x, q)])
+        dz = ca.Function(f"{name}_d0", [x, q], [ca.DM.zeros(1, 1), ca.DM.zeros(n, 1), ca.DM.zeros(n * n, 1)])
+        out = (ca.Function.conditional(f"{name}_vc", [zero], dense), ca.Function.conditional(f"{name}_dc", [dz], dv))
+        _CONDITIONALS[id(g)] = (g, ct.g_diff, *out)
+        return out
+
+
+class _Calls:
+    """The MX side of a model's CallTerms for one parameter vector: the parameters of every call
+    (one SX function of the parameter vector), then conditional calls of the value or of the
+    derivatives; contributions summed."""
+
+    def __init__(self, tag: str, par: ca.SX, calls: dict[str, CallTerm], hess: set[str]):
+        self.calls, self.hess = calls, hess
+        qs, acts = [], []
+        for ct in calls.values():
+            qs.extend(ct.qs)
+            acts.extend(ct.active if ct.active is not None else [ca.SX(1)] * len(ct.qs))
+        self.Q = ca.Function(f"{tag}_q", [par], [ca.densify(ca.vec(q)) for q in qs] + [ca.densify(a) for a in acts])
+        self.n_calls = len(qs)
+        self._val = {name: _conditional(ct)[0] for name, ct in calls.items()}
+        self._diff = {name: _conditional(ct)[1] for name, ct in calls.items()}
+
+    def _each(self, par: ca.MX):
+        out = self.Q(par)
+        qs, acts = out[:self.n_calls], out[self.n_calls:]
+        i = 0
+        for name, ct in self.calls.items():
+            for _ in ct.qs:
+                yield name, acts[i], qs[i]
+                i += 1
+
+    def value(self, x: ca.MX, par: ca.MX, only: str | None = None) -> ca.MX:
+        """Sum of the calls' values (of the term ``only``, if given)."""
+        total = ca.MX(0)
+        for name, a, q in self._each(par):
+            if only is None or name == only:
+                total += self._val[name](a, x, q)
+        return total
+
+    def derivatives(self, x: ca.MX, par: ca.MX, n: int) -> tuple[ca.MX, ca.MX, ca.MX]:
+        """(value, gradient (n,), Hessian (n*n,)) summed over the calls (no Hessian for the
+        names outside ``hess``)."""
+        v, g, H = ca.MX(0), ca.MX.zeros(n, 1), ca.MX.zeros(n * n, 1)
+        for name, a, q in self._each(par):
+            cv, cg, cH = self._diff[name](a, x, q)
+            v, g = v + cv, g + cg
+            if name in self.hess:
+                H = H + cH
+        return v, g, H
+
+
+def build_models(name: str, x: ca.SX, w: ca.SX, r: ca.SX, fs: list[ca.SX], running: dict,
+                 rT: ca.SX, terminal: dict, simplex: tuple[int, int] | None = None,
+                 linearised: tuple[str, ...] = ()) -> tuple[KnotModel, ...]:
+    """Derive a family of knot models, one per dynamics in ``fs``, with one cost, one layout and
+    one library (compiled when a solve first needs it): e.g. one model per mode for a problem
+    whose modes are fixed, so that a knot evaluates only its own mode's dynamics (see
+    :class:`OCP` ``models``). Arguments as :func:`build_model`."""
     n, m = x.numel(), w.numel()
-    l = sum(running.values()) if running else ca.SX(0)
-    lT = sum(terminal.values()) if terminal else ca.SX(0)
+    plain, calls = _split(running)
+    plain_T, calls_T = _split(terminal)
+    l = sum(plain.values()) if plain else ca.SX(0)
+    lT = sum(plain_T.values()) if plain_T else ca.SX(0)
     lx, lw = ca.gradient(l, x), ca.gradient(l, w)
-    lc = sum((v for k, v in running.items() if k not in linearised), ca.SX(0))
+    lc = sum((v for k, v in plain.items() if k not in linearised), ca.SX(0))
     lcx, lcw = ca.gradient(lc, x), ca.gradient(lc, w)
-    pieces = [f, row_major(ca.jacobian(f, x)), row_major(ca.jacobian(f, w)), l, lx, lw,
-              row_major(ca.jacobian(lcx, x)), row_major(ca.jacobian(lcw, x)), row_major(ca.jacobian(lcw, w))]
+    cost = [l, lx, lw, row_major(ca.jacobian(lcx, x)), row_major(ca.jacobian(lcw, x)),
+            row_major(ca.jacobian(lcw, w))]
     sizes = [n, n * n, n * m, 1, n, m, n * n, m * n, m * m]
     names = ["f", "fx", "fw", "l", "lx", "lw", "lxx", "lwx", "lww"]
     offsets, o = {}, 0
-    for nm, s in zip(names, sizes):
+    for nm, sz in zip(names, sizes):
         offsets[nm] = o
-        o += s
+        o += sz
     offsets["end"] = o
-    diff = ca.Function(f"{name}_diff", [x, w, r], [ca.densify(ca.vertcat(*pieces))])
+    hess = {k for k in calls if k not in linearised}  # a linearised CallTerm: value and gradient
+    run_calls = _Calls(f"{name}_run", r, calls, hess) if calls else None
+    term_calls = _Calls(f"{name}_ter", rT, calls_T, set(calls_T)) if calls_T else None
+    X, W, R = ca.MX.sym("x", n), ca.MX.sym("w", m), ca.MX.sym("r", r.numel())
 
-    # Rollout step with the DDP control law w = clamp(wb + alpha k + K (x - xb)).
+    # rollout step pieces: the DDP control law w = clamp(wb + alpha k + K (x - xb))
     xb, wb, k = ca.SX.sym("xb", n), ca.SX.sym("wb", m), ca.SX.sym("k", m)
     K = ca.SX.sym("K", m * n)
     alpha = ca.SX.sym("alpha")
@@ -349,22 +582,87 @@ def build_model(name: str, x: ca.SX, w: ca.SX, r: ca.SX, f: ca.SX, running: dict
         p = ca.fmax(wn[a:b], 0)
         p = p / ca.sum1(p)  # clip-and-renormalise retraction onto the simplex
         wn = ca.vertcat(wn[:a], p, wn[b:])
-    fx_sub = ca.Function("fsub", [x, w, r], [f, l])
-    xnext, lval = fx_sub(x, wn, r)
-    step = ca.Function(f"{name}_step", [x, xb, wb, k, K, alpha, lo, hi, r],
-                       [ca.densify(xnext), ca.densify(wn), ca.densify(lval)])
+    step_in = [x, xb, wb, k, K, alpha, lo, hi, r]
 
-    term_names = tuple(running)
-    terms = ca.Function(f"{name}_terms", [x, w, r], [ca.vertcat(*running.values()) if running else ca.SX(0, 1)])
+    sources, slots_of = [], []
+    family = len(fs) > 1
+    for i, f in enumerate(fs):
+        sfx = str(i) if family else ""
+        pieces = [f, row_major(ca.jacobian(f, x)), row_major(ca.jacobian(f, w)), *cost]
+        fx_sub = ca.Function("fsub", [x, w, r], [f, l])
+        xnext, lval = fx_sub(x, wn, r)
+        if run_calls is None:
+            diff = ca.Function(f"{name}_diff{sfx}", [x, w, r], [ca.densify(ca.vertcat(*pieces))])
+            step = ca.Function(f"{name}_step{sfx}", step_in,
+                               [ca.densify(xnext), ca.densify(wn), ca.densify(lval)])
+        else:
+            P = ca.Function(f"{name}_plain{sfx}", [x, w, r], [ca.densify(ca.vertcat(*pieces))])
+            cv, cg, cH = run_calls.derivatives(X, R, n)
+            add = ca.vertcat(ca.MX.zeros(offsets["l"], 1), cv, cg, ca.MX.zeros(m, 1), cH,
+                             ca.MX.zeros(m * n + m * m, 1))
+            diff = ca.Function(f"{name}_diff{sfx}", [X, W, R], [P(X, W, R) + add])
+            law = ca.Function(f"{name}_law{sfx}", step_in, [ca.densify(xnext), ca.densify(wn), ca.densify(lval)])
+            S_in = [ca.MX.sym(nm, v.sparsity()) for nm, v in
+                    zip(("x", "xb", "wb", "k", "K", "alpha", "lo", "hi", "r"), step_in)]
+            xn_, wn_, l_ = law(*S_in)
+            step = ca.Function(f"{name}_step{sfx}", S_in, [xn_, wn_, l_ + run_calls.value(S_in[0], S_in[-1])])
+        slots_of.append((len(sources), len(sources) + 1))
+        sources += [diff, step]
+
     lTx = ca.gradient(lT, x)
-    terminal_diff = ca.Function(f"{name}_tdiff", [x, rT], [ca.densify(ca.vertcat(lT, lTx, row_major(ca.jacobian(lTx, x))))])
-    terminal_terms = ca.Function(f"{name}_tterms", [x, rT],
-                                 [ca.vertcat(*terminal.values()) if terminal else ca.SX(0, 1)])
-    return KnotModel(name=name, n=n, m=m, nr=r.numel(), nr_terminal=rT.numel(), term_names=term_names,
-                     terminal_term_names=tuple(terminal), simplex=simplex,
-                     diff=compile_function(diff), step=compile_function(step),
-                     terms=compile_function(terms), terminal_diff=compile_function(terminal_diff),
-                     terminal_terms=compile_function(terminal_terms), offsets=offsets)
+    tpieces = ca.densify(ca.vertcat(lT, lTx, row_major(ca.jacobian(lTx, x))))
+    if term_calls is None:
+        tdiff = ca.Function(f"{name}_tdiff", [x, rT], [tpieces])
+    else:
+        XT, RT = ca.MX.sym("x", n), ca.MX.sym("rT", rT.numel())
+        PT = ca.Function(f"{name}_tplain", [x, rT], [tpieces])
+        cv, cg, cH = term_calls.derivatives(XT, RT, n)
+        tdiff = ca.Function(f"{name}_tdiff", [XT, RT], [PT(XT, RT) + ca.vertcat(cv, cg, cH)])
+    # named terms (plain ones in one SX function, CallTerms through the same calls as above)
+    def named(tag, args, syms, plain_d, calls_d, calls_obj, names):
+        if not names:
+            return ca.Function(tag, syms, [ca.SX(0, 1)])
+        if calls_obj is None:
+            return ca.Function(tag, syms, [ca.vertcat(*plain_d.values())])
+        MXs = [ca.MX.sym(f"a{i}", v.sparsity()) for i, v in enumerate(syms)]
+        if plain_d:
+            Pn = ca.Function(f"{tag}_plain", syms, [ca.densify(v) for v in plain_d.values()])
+            pv = dict(zip(plain_d, Pn(*MXs) if len(plain_d) > 1 else [Pn(*MXs)]))
+        else:
+            pv = {}
+        vals = [pv[k] if k in plain_d else calls_obj.value(MXs[0], MXs[-1], only=k) for k in names]
+        return ca.Function(tag, MXs, [ca.vertcat(*vals)])
+
+    tdiff_slot = len(sources)
+    sources.append(tdiff)
+    library = _Library(name, sources)
+    terms_library = _Library(f"{name}_terms", [
+        named(f"{name}_terms", None, [x, w, r], plain, calls, run_calls, list(running)),
+        named(f"{name}_tterms", None, [x, rT], plain_T, calls_T, term_calls, list(terminal))])
+    return tuple(KnotModel(name=f"{name}_m{i}" if family else name, n=n, m=m, nr=r.numel(),
+                           nr_terminal=rT.numel(), term_names=tuple(running),
+                           terminal_term_names=tuple(terminal), simplex=simplex, library=library,
+                           terms_library=terms_library, slots=(d, st, tdiff_slot), offsets=dict(offsets))
+                 for i, (d, st) in enumerate(slots_of))
+
+
+def build_model(name: str, x: ca.SX, w: ca.SX, r: ca.SX, f: ca.SX, running: dict,
+                rT: ca.SX, terminal: dict, simplex: tuple[int, int] | None = None,
+                linearised: tuple[str, ...] = ()) -> KnotModel:
+    """Derive a knot model (compiled when a solve first needs it).
+
+    Args:
+        x, w, r: SX symbols (n,), (m,), (nr,).
+        f: next state (n,) in (x, w, r).
+        running: named running-cost terms, scalars in (x, w, r), or :class:`CallTerm` (in x and r).
+        rT: terminal parameter symbol; terminal: named terminal-cost terms in (x, rT) (or
+            CallTerm in x and rT).
+        simplex: slice of w constrained to the probability simplex (projected in the rollout).
+        linearised: running terms whose Hessian is left out (concave terms such as the mode
+            sparsity: their linearisation bounds them from above, so the DDP model stays convex
+            and a step that decreases the model decreases the cost, as in majorise-minimise).
+    """
+    return build_models(name, x, w, r, [f], running, rT, terminal, simplex, linearised)[0]
 
 
 class Evaluator:
@@ -393,10 +691,20 @@ class OCP:
     """One discretised optimal control problem for the DDP core (immutable data).
 
     Attributes:
-        model: the compiled knot model.
+        model: the knot model (every knot's, unless ``models`` is given: then it fixes the
+            layout and is what CasADi's mapped fallback evaluates, e.g. an all-modes model).
         x0: (n,) initial state.
         params: (T, nr) per-knot parameters; terminal_params: (nr_terminal,).
         lower, upper: (T, m) bounds on w (may be +-inf).
+        models: optional knot models with ``model``'s layout, one chosen per knot: knot t uses
+            ``models[model_index[t]]`` when the models are called natively (e.g. one model per
+            fixed mode, each evaluating only its own dynamics). They must compute what ``model``
+            computes at those knots (same cost; same dynamics under the knot's parameters); the
+            terminal cost is the first one's.
+        model_index: (T,) ints in [0, len(models)).
+        slack: optional function of the states (T+1, n) -> array of slacks that a barrier in the
+            cost keeps positive (the cost is not finite where one is <= 0); the line search's
+            fraction-to-boundary rule uses it (:class:`~chddp_opt.ddp.DDPOptions`).
     """
 
     model: KnotModel
@@ -405,6 +713,9 @@ class OCP:
     terminal_params: np.ndarray
     lower: np.ndarray
     upper: np.ndarray
+    models: tuple = ()
+    model_index: np.ndarray | None = None
+    slack: Callable[[np.ndarray], np.ndarray] | None = None
 
     def __post_init__(self):
         md, T = self.model, self.params.shape[0]
@@ -414,6 +725,20 @@ class OCP:
             a = np.array(getattr(self, name), float)
             a.setflags(write=False)
             object.__setattr__(self, name, a)
+        models = tuple(self.models)
+        object.__setattr__(self, "models", models)
+        if (self.model_index is None) != (not models):
+            raise ValueError("OCP: models and model_index come together")
+        if models:
+            if not all(md.same_layout(other) for other in models):
+                raise ValueError("OCP: every model in models needs the layout of model")
+            index = np.array(self.model_index)
+            if index.shape != (T,) or not np.issubdtype(index.dtype, np.integer) \
+                    or (T and (index.min() < 0 or index.max() >= len(models))):
+                raise ValueError(f"OCP: model_index must be ({T},) ints in [0, {len(models)})")
+            index = index.astype(np.int64)
+            index.setflags(write=False)
+            object.__setattr__(self, "model_index", index)
 
     @property
     def T(self) -> int:
@@ -431,14 +756,24 @@ class OCP:
         return float(sum(self.cost_terms(xs, ws).values()))
 
     def cost_terms(self, xs: np.ndarray, ws: np.ndarray) -> dict[str, float]:
-        """Named cost terms summed over the horizon (running) plus terminal terms."""
+        """Named cost terms summed over the horizon (running) plus terminal terms (xs (T+1, n),
+        ws (T, m)). The terms are the same for every model of ``models``: the first one's
+        library evaluates them (knot by knot from numba where it is loaded)."""
+        md = self.models[0] if self.models else self.model
         out: dict[str, float] = {}
-        if self.model.term_names:
-            vals = np.asarray(self.model.terms_map(self.T)(xs[:-1].T, ws.T, self.params.T)).sum(axis=1)
-            out.update({k: float(v) for k, v in zip(self.model.term_names, vals)})
-        if self.model.terminal_term_names:
-            vals = np.asarray(self.model.terminal_terms(xs[-1], self.terminal_params)).ravel()
-            for k, v in zip(self.model.terminal_term_names, vals):
+        if md.term_names:
+            fn = md.native_terms()
+            if fn is not None:
+                vals = native_terms(fn.address, fn.mem, np.zeros(max(1, fn.sz_iw), np.int64),
+                                    np.zeros(max(1, fn.sz_w)), np.zeros(fn.sz_arg, np.int64),
+                                    np.zeros(fn.sz_res, np.int64), _owned(xs), _owned(ws), _owned(self.params),
+                                    np.zeros((self.T, len(md.term_names)))).sum(axis=0)
+            else:
+                vals = np.asarray(md.terms_map(self.T)(xs[:-1].T, ws.T, self.params.T)).sum(axis=1)
+            out.update({k: float(v) for k, v in zip(md.term_names, vals)})
+        if md.terminal_term_names:
+            vals = np.asarray(md.terminal_terms(xs[-1], self.terminal_params)).ravel()
+            for k, v in zip(md.terminal_term_names, vals):
                 out[k] = out.get(k, 0.0) + float(v)
         return out
 
@@ -452,30 +787,36 @@ def _owned(a: np.ndarray) -> np.ndarray:
 class OCPData:
     """Preallocated buffers of one solve of an :class:`OCP` (Crocoddyl's ``createData``).
 
-    ``native``: the model's functions are called knot by knot from numba (``ctx`` and the work
-    arrays below); otherwise through CasADi's mapped functions. Either way the numbers are the
-    same (one compiled library computes them).
+    ``native``: the models' functions are called knot by knot from numba (``ctx``, one row per
+    model, ``index``, knot t's row, and the work arrays below); otherwise through CasADi's mapped
+    functions of ``ocp.model``. Either way the numbers are the same.
     """
 
     def __init__(self, ocp: OCP):
         md, T = ocp.model, ocp.T
         n, m, nr = md.n, md.m, md.nr
         self.ocp = ocp
-        fns = None if FORCE_CASADI_MAPS else md.native()
-        self.native = fns is not None
+        triples = None
+        if not FORCE_CASADI_MAPS:
+            triples = [k.native() for k in (ocp.models or (md,))]
+            if any(t is None for t in triples):
+                triples = None
+        self.native = triples is not None
         self.D = np.zeros((T, md.size))  # knot derivatives (module docstring layout)
         self.DT = np.zeros(1 + n + n * n)  # terminal l, l_x, l_xx
         # writable contiguous copies: the kernels take raw row addresses, and one array type
         # (numba types read-only arrays apart) means one compiled signature per kernel
         self.x0, self.params, self.terminal_params, self.lower, self.upper = (
             _owned(v) for v in (ocp.x0, ocp.params, ocp.terminal_params, ocp.lower, ocp.upper))
+        self.index = (np.array(ocp.model_index, np.int64) if ocp.models and self.native
+                      else np.zeros(T, np.int64))
         if self.native:
-            self.ctx, self.iw, self.w, self.argv, self.resv = _work_arrays(fns)
+            self.ctx, self.iw, self.w, self.argv, self.resv = _work_arrays(triples)
             self._alpha = np.zeros(1)
             self._lbuf = np.zeros(1)
             self._DTbuf = np.zeros(1 + n + n * n)
             return
-        self.ctx = np.zeros(6, np.int64)  # address 0: kernels take D and DT as given
+        self.ctx = np.zeros((1, 6), np.int64)  # address 0: kernels take D and DT as given
         self.iw, self.w = np.zeros(1, np.int64), np.zeros(1)
         self.argv, self.resv = np.zeros(1, np.int64), np.zeros(1, np.int64)
         self._diff = Evaluator(md.diff_map(T), [(T, n), (T, m), (T, nr)], [(T, md.size)])
@@ -492,14 +833,15 @@ class OCPData:
         """Closed-loop rollout w = clamp(ws_bar + alpha k + K (x - xs_bar)).
 
         xs_bar (T+1, n), ws_bar (T, m), k (T, m), K (T, m, n) C-contiguous. Returns xs (T+1, n),
-        ws (T, m), total cost (fresh arrays; cost inf when not finite).
+        ws (T, m), total cost (fresh arrays; cost inf when not finite, and then the natively
+        evaluated states after the first non-finite knot cost are NaN).
         """
         T, n, m = self.ocp.T, self.ocp.model.n, self.ocp.model.m
         if self.native:
             xs, ws = np.empty((T + 1, n)), np.empty((T, m))
             self._alpha[0] = alpha
-            cost = native_rollout(self.ctx, self.iw, self.w, self.argv, self.resv, self.x0, xs_bar, ws_bar,
-                                  k, K, self._alpha, self.lower, self.upper, self.params,
+            cost = native_rollout(self.ctx, self.index, self.iw, self.w, self.argv, self.resv, self.x0, xs_bar,
+                                  ws_bar, k, K, self._alpha, self.lower, self.upper, self.params,
                                   self.terminal_params, xs, ws, self._lbuf, self._DTbuf)
             return xs, ws, cost
         a = self._roll.args
@@ -527,7 +869,7 @@ class OCPData:
         into ``self.D`` and ``self.DT`` (returned; overwritten by the next call)."""
         if self.native:
             xs, ws = _owned(xs), _owned(ws)
-            native_derivatives(self.ctx, self.iw, self.w, self.argv, self.resv, xs, ws, self.params,
+            native_derivatives(self.ctx, self.index, self.iw, self.w, self.argv, self.resv, xs, ws, self.params,
                                self.terminal_params, self.D, self.DT)
             return self.D, self.DT
         self._diff.args[0][...] = xs[:-1]

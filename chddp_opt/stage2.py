@@ -34,7 +34,7 @@ import numpy as np
 
 from .ddp import DDPOptions, DDPResult, solve_ddp
 from .environment import CollisionReport, Environment, check_trajectory, place_footprint
-from .models import OCP, KnotModel, build_model
+from .models import OCP, CallTerm, KnotModel, build_model, build_models
 from .objective import ObjectiveWeights, control_cost, goal_cost, one_hot
 from .regions import (RegionSet, RegionTest, obstacle_pieces, patch_regions, segment_regions,
                       segment_separating_regions, workspace_halfspaces)
@@ -102,9 +102,15 @@ class Stage2Options:
             raise ValueError("face_buckets: an increasing sequence of face counts >= 3")
 
 
+#: region faces per call of the compiled region terms: a call whose faces are all padding is
+#: skipped at run time (see models.CallTerm), so a knot pays for its regions' real faces
+REGION_CHUNK = 4
+
+
 def _region_terms(system: HybridSystem, x: ca.SX, rows: ca.SX, faces: int) -> tuple[ca.SX, ca.SX]:
     """(penalty, barrier) of the footprint at x against one padded region ``rows`` (3 faces):
-    sum max(0, A v - b)^2 and -sum log(b - A v) over vertices v and faces (padding rows give 0)."""
+    sum max(0, A v - b)^2 and -sum log(b - A v) over vertices v and faces (padding rows give 0).
+    The plain definition: the model computes the same by chunks (``_chunk_functions``)."""
     A = ca.reshape(rows[:2 * faces], 2, faces).T
     b = rows[2 * faces:3 * faces]
     penalty, barrier = 0, 0
@@ -115,9 +121,137 @@ def _region_terms(system: HybridSystem, x: ca.SX, rows: ca.SX, faces: int) -> tu
     return penalty, barrier
 
 
+def _chunk_functions(system: HybridSystem, C: int) -> dict[str, tuple[ca.Function, ca.Function]]:
+    """Value and hand-derived (value, gradient (n,), Hessian (n*n,)) functions of the two region
+    terms over one chunk of C faces, in (x, q = [A (C x 2, row-major) | b (C) | weight]):
+
+    * ``barrier``: -weight sum_i log prod_j max(b_i - a_i v_j, 0) (one log per face: the
+      product of a face's vertex slacks; a slack <= 0 makes it +inf, so a trial outside the
+      region has an infinite cost, as with a log per vertex);
+    * ``penalty``: weight sum_ij max(0, a_i v_j - b_i)^2.
+
+    Vertices v_j = p + R(theta) c_j (the pose of ``system.pose``, footprint vertices c_j, or the
+    point). With d_j = R c_j, dv/dtheta = perp(d_j) = (-d_jy, d_jx), d2v/dtheta2 = -d_j, so for
+    s = b - a.v: ds/dp = -a, ds/dtheta = -a.perp(d), d2s/dtheta2 = a.d, and
+    grad(-log s) = (a, a.perp(d)) / s, Hess(-log s) = g g^T / s^2 - (a.d) / s e_theta e_theta^T.
+    About 30 operations per (face, vertex) instead of about 90 from automatic differentiation.
+    """
+    n = system.n
+    ix, iy, ith = system.pose
+    x, q = ca.SX.sym("x", n), ca.SX.sym("q", 3 * C + 1)
+    A, b, wgt = [(q[2 * i], q[2 * i + 1]) for i in range(C)], [q[2 * C + i] for i in range(C)], q[3 * C]
+    body = [(0.0, 0.0)] if system.footprint is None else [tuple(map(float, c)) for c in system.footprint]
+    if ith is None:
+        ds = [(ca.SX(cx), ca.SX(cy)) for cx, cy in body]
+    else:
+        c, sn = ca.cos(x[ith]), ca.sin(x[ith])
+        ds = [(c * cx - sn * cy, sn * cx + c * cy) for cx, cy in body]
+    px, py = x[ix], x[iy]
+    rot = ith is not None
+
+    def place(gp, gth, hpp, hpt, htt):
+        """gradient and Hessian in x from the pose blocks (p: 2, theta)."""
+        g = ca.SX.zeros(n)
+        H = ca.SX.zeros(n, n)
+        g[ix], g[iy] = gp[0], gp[1]
+        H[ix, ix], H[ix, iy], H[iy, ix], H[iy, iy] = hpp[0], hpp[1], hpp[1], hpp[2]
+        if rot:
+            g[ith] = gth
+            H[ix, ith] = H[ith, ix] = hpt[0]
+            H[iy, ith] = H[ith, iy] = hpt[1]
+            H[ith, ith] = htt
+        return g, ca.vec(H.T)
+
+    bar_v, pen_v = ca.SX(0), ca.SX(0)
+    bar_gp, pen_gp = [ca.SX(0), ca.SX(0)], [ca.SX(0), ca.SX(0)]
+    bar_gt, pen_gt = ca.SX(0), ca.SX(0)
+    bar_pp, pen_pp = [ca.SX(0)] * 3, [ca.SX(0)] * 3
+    bar_pt, pen_pt = [ca.SX(0), ca.SX(0)], [ca.SX(0), ca.SX(0)]
+    bar_tt, pen_tt = ca.SX(0), ca.SX(0)
+    for (ax, ay), bi in zip(A, b):
+        prod, inv_sum, inv2_sum, inv2t_sum = ca.SX(1), ca.SX(0), ca.SX(0), ca.SX(0)
+        ind_sum, ind_t_sum, e_sum = ca.SX(0), ca.SX(0), ca.SX(0)
+        for dx, dy in ds:
+            s = bi - (ax * (px + dx) + ay * (py + dy))
+            prod *= ca.fmax(s, 0)
+            inv = 1 / s
+            inv2 = inv * inv
+            inv_sum += inv
+            inv2_sum += inv2
+            e = ca.fmax(-s, 0)
+            ind = e > 0
+            pen_v += e * e
+            e_sum += e
+            ind_sum += ind
+            if rot:
+                t = ay * dx - ax * dy  # a . perp(d)
+                u = ax * dx + ay * dy  # a . d
+                bar_gt += inv * t
+                inv2t_sum += inv2 * t
+                bar_tt += inv2 * t * t - inv * u
+                pen_gt += 2 * e * t
+                ind_t_sum += ind * t
+                pen_tt += 2 * ind * t * t - 2 * e * u
+        bar_v -= ca.log(prod)
+        bar_gp = [bar_gp[0] + inv_sum * ax, bar_gp[1] + inv_sum * ay]
+        bar_pp = [bar_pp[0] + inv2_sum * ax * ax, bar_pp[1] + inv2_sum * ax * ay, bar_pp[2] + inv2_sum * ay * ay]
+        bar_pt = [bar_pt[0] + inv2t_sum * ax, bar_pt[1] + inv2t_sum * ay]
+        pen_gp = [pen_gp[0] + 2 * e_sum * ax, pen_gp[1] + 2 * e_sum * ay]
+        pen_pp = [pen_pp[0] + 2 * ind_sum * ax * ax, pen_pp[1] + 2 * ind_sum * ax * ay,
+                  pen_pp[2] + 2 * ind_sum * ay * ay]
+        pen_pt = [pen_pt[0] + 2 * ind_t_sum * ax, pen_pt[1] + 2 * ind_t_sum * ay]
+    out = {}
+    for name, v, gp, gt, hpp, hpt, htt in (("barrier", bar_v, bar_gp, bar_gt, bar_pp, bar_pt, bar_tt),
+                                           ("penalty", pen_v, pen_gp, pen_gt, pen_pp, pen_pt, pen_tt)):
+        g, H = place(gp, gt, hpp, hpt, htt)
+        tag = f"{system.name}_{name}{C}"
+        out[name] = (ca.Function(tag, [x, q], [wgt * v]),
+                     ca.Function(f"{tag}_d", [x, q], [wgt * v, wgt * g, wgt * H]))
+    return out
+
+
+def _region_calls(system: HybridSystem, par: ca.SX, blocks: list[int], faces: int, weight: ca.SX,
+                  kind: str, on: ca.SX, fns) -> CallTerm:
+    """The ``kind`` region term over the padded regions starting at ``par[o]`` for o in blocks
+    (3 faces entries each), one call per chunk of REGION_CHUNK faces; a call is on when ``on``
+    and its chunk has a real face (padding rows are A = 0, b = 1)."""
+    C = REGION_CHUNK
+    g, gd = fns[kind]
+    qs, active = [], []
+    for o in blocks:
+        for c0 in range(0, faces, C):
+            k = min(C, faces - c0)
+            Ac = par[o + 2 * c0:o + 2 * (c0 + k)]
+            bc = par[o + 2 * faces + c0:o + 2 * faces + c0 + k]
+            # a short last chunk is padded to C faces with inactive rows
+            q = ca.vertcat(Ac, ca.SX.zeros(2 * (C - k)), bc, ca.SX.ones(C - k), weight)
+            qs.append(q)
+            active.append(ca.logic_and(on, ca.sumsqr(Ac) > 0))
+    return CallTerm(g, tuple(qs), tuple(active), gd)
+
+
+def _region_slack(system: HybridSystem, rows1: np.ndarray, rows2: np.ndarray, faces: int):
+    """slack(xs) -> (N, k): b - A v of every footprint vertex v at knot t against the real
+    (not padding) faces of its two barrier regions (rows (T+1, 3 faces) each, the knot's model
+    parameters): what the barrier keeps positive (``OCP.slack``, for the line search's
+    fraction-to-boundary rule)."""
+    F = faces
+    A = np.concatenate([rows1[:, :2 * F].reshape(-1, F, 2), rows2[:, :2 * F].reshape(-1, F, 2)], axis=1)
+    b = np.concatenate([rows1[:, 2 * F:], rows2[:, 2 * F:]], axis=1)  # (T+1, 2F)
+    real = np.any(A != 0, axis=2)  # padding rows are A = 0, b = 1
+    knot = np.nonzero(real)[0]
+    Ax, Ay, bb = A[real][:, 0:1], A[real][:, 1:2], b[real][:, None]
+
+    def slack(xs: np.ndarray) -> np.ndarray:
+        verts = place_footprint(system.footprint, system.config(xs))[knot]  # (N, k, 2)
+        return bb - Ax * verts[:, :, 0] - Ay * verts[:, :, 1]
+
+    return slack
+
+
 @lru_cache(maxsize=32)
-def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeights(), faces: int = 8
-                 ) -> KnotModel:
+def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeights(), faces: int = 8,
+                 mode: int | None = None) -> KnotModel:
     """Original objective plus region terms over the two segments around each knot.
 
     Per-knot parameters: one-hot mode (N_a), the regions of the segment before and after the
@@ -125,24 +259,48 @@ def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeig
     (:meth:`RegionSet.padded`), a quadratic-penalty weight w (restoration) and a barrier weight
     mu. Terminal parameters: goal, tolerance, the last segment's region and mu. Term names:
     ``control``, ``goal`` (the original objective), ``regions`` (penalty), ``barrier``.
+
+    ``mode=None``: the dynamics of every mode weighted by the one-hot parameter; ``mode=a``: mode
+    a's dynamics alone (the one-hot is then ignored), one model of a family sharing one
+    library; an OCP picks the model per knot (``OCP(models=..., model_index=modes)``), so that
+    a knot evaluates only its own mode. Same layout and, under a knot's own one-hot, the same
+    numbers. The region terms are calls per chunk of faces (``REGION_CHUNK``) with
+    hand-written derivatives, skipped where the chunk is padding (see ``_chunk_functions``).
     """
+    if mode is not None:
+        if not 0 <= mode < system.n_modes:
+            raise ValueError(f"mode: must be in [0, {system.n_modes}), got {mode}")
+        return _stage2_family(system, weights, faces)[mode]
+    return _stage2_models(system, weights, faces, None)[0]
+
+
+@lru_cache(maxsize=32)
+def _stage2_family(system: HybridSystem, weights: ObjectiveWeights, faces: int) -> tuple[KnotModel, ...]:
+    return _stage2_models(system, weights, faces, tuple(range(system.n_modes)))
+
+
+def _stage2_models(system: HybridSystem, weights: ObjectiveWeights, faces: int,
+                   modes: tuple[int, ...] | None) -> tuple[KnotModel, ...]:
     n, m, na = system.n, system.m, system.n_modes
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
     F = faces
     r = ca.SX.sym("r", na + 6 * F + 2)
     p, w, mu = r[:na], r[na + 6 * F], r[na + 6 * F + 1]
-    pen1, bar1 = _region_terms(system, x, r[na:na + 3 * F], F)
-    pen2, bar2 = _region_terms(system, x, r[na + 3 * F:na + 6 * F], F)
+    fns = _chunk_functions(system, REGION_CHUNK)
+    blocks = [na, na + 3 * F]
     # mu = 0 switches the barrier off (restoration starts outside the regions, where log is NaN)
-    barrier = ca.if_else(mu > 0, mu * (bar1 + bar2), 0)
+    penalty = _region_calls(system, r, blocks, F, w, "penalty", w != 0, fns)
+    barrier = _region_calls(system, r, blocks, F, mu, "barrier", mu > 0, fns)
     rT = ca.SX.sym("rT", 2 * n + 3 * F + 1)
-    penT, barT = _region_terms(system, x, rT[2 * n:2 * n + 3 * F], F)
     muT = rT[-1]
-    return build_model(f"{system.name}_stage2b_f{F}", x, u, r, system.relaxed(x, u, p),
-                       {"control": control_cost(system, u, weights.control), "regions": w * (pen1 + pen2),
-                        "barrier": barrier},
-                       rT, {"goal": goal_cost(system, x, rT[:n], rT[n:2 * n], weights.goal),
-                            "barrier": ca.if_else(muT > 0, muT * barT, 0)})
+    barrier_T = _region_calls(system, rT, [2 * n], F, muT, "barrier", muT > 0, fns)
+    running = {"control": control_cost(system, u, weights.control), "regions": penalty, "barrier": barrier}
+    terminal = {"goal": goal_cost(system, x, rT[:n], rT[n:2 * n], weights.goal), "barrier": barrier_T}
+    if modes is None:
+        return (build_model(f"{system.name}_stage2c_f{F}", x, u, r, system.relaxed(x, u, p), running,
+                            rT, terminal),)
+    return build_models(f"{system.name}_stage2c_f{F}_modes", x, u, r, [system.discrete(x, u, a) for a in modes],
+                        running, rT, terminal)
 
 
 @dataclass(frozen=True, eq=False)
@@ -234,10 +392,17 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     def ocp_for(regions: RegionSet, seg: np.ndarray, weight: float, mu: float, margin: float = 0.0) -> OCP:
         faces = faces_for(regions, seg)
         before = np.concatenate([seg[:1], seg[:-1]])  # knot t: segments t-1 and t
-        params = np.hstack([P, regions.padded(before, faces, margin), regions.padded(seg, faces, margin),
-                            np.full((T, 1), weight), np.full((T, 1), mu)])
-        terminal = np.concatenate([goal, tol, regions.padded(seg[-1:], faces, margin)[0], [mu]]).astype(float)
-        return OCP(stage2_model(system, weights, faces), x0, params, terminal, lower, upper)
+        rows_before, rows_after = regions.padded(before, faces, margin), regions.padded(seg, faces, margin)
+        params = np.hstack([P, rows_before, rows_after, np.full((T, 1), weight), np.full((T, 1), mu)])
+        last = regions.padded(seg[-1:], faces, margin)
+        terminal = np.concatenate([goal, tol, last[0], [mu]]).astype(float)
+        # one model per mode (each knot evaluates only its own mode's dynamics); the all-modes
+        # model fixes the layout and serves CasADi's mapped fallback
+        per_mode = tuple(stage2_model(system, weights, faces, a) for a in range(system.n_modes))
+        slack = _region_slack(system, np.concatenate([rows_before, last]), np.concatenate([rows_after, last]),
+                              faces) if mu > 0 else None
+        return OCP(stage2_model(system, weights, faces), x0, params, terminal, lower, upper,
+                   models=per_mode, model_index=modes, slack=slack)
 
     us = np.asarray(us_init, float)
     xs = system.rollout(x0, us, modes)

@@ -350,12 +350,14 @@ def test_warm_up_compiles_exactly_what_a_solve_uses():
     from chddp_opt import ddp, models
 
     ddp.warm_up(((3, 2),))
-    kernels = (ddp._backward, ddp._interior_newton, ddp._qp_ws, models.native_rollout, models.knot_diff,
-               models.terminal_diff)
+    kernels = (ddp._backward, ddp._interior_newton, ddp._qp_ws, ddp._linear_rollout, models.native_rollout,
+               models.knot_diff, models.terminal_diff, models.native_terms)
     before = {k: set(k.signatures) for k in kernels}
     _, ocp = unicycle_ocp(30, bound=0.3)  # bounds bind: the active-set QP runs too
-    res = solve_ddp(ocp, np.zeros((30, 2)), DDPOptions(stop="expected"))
-    assert res.K is not None and np.any(~res.free)
+    ocp = OCP(ocp.model, ocp.x0, ocp.params, ocp.terminal_params, ocp.lower, ocp.upper,
+              slack=lambda xs: 3.0 - xs[:, 0])  # the fraction-to-boundary rule runs too
+    res = solve_ddp(ocp, np.zeros((30, 2)), DDPOptions(stop="expected", fraction_to_boundary=0.9))
+    assert res.K is not None and np.any(~res.free) and res.cost_terms["state"] > 0
     for k in kernels:
         assert set(k.signatures) == before[k], f"{k.__name__} compiled a new signature"
 
@@ -370,3 +372,70 @@ def test_result_pickles_with_its_gains():
     np.testing.assert_array_equal(back.K, res.K)
     np.testing.assert_array_equal(back.ws, res.ws)
     assert back.cost_terms == res.cost_terms and back.status is res.status
+
+
+def test_line_search_options_are_validated():
+    with pytest.raises(ValueError, match="alpha_start"):
+        DDPOptions(alpha_start="half")
+    with pytest.raises(ValueError, match="fraction_to_boundary"):
+        DDPOptions(fraction_to_boundary=1.0)
+
+
+def _wall_ocp(T: int = 40, mu: float = 1e-2):
+    """1-D point x' = x + 0.1 u pulled towards x = 2 by its cost, a log barrier keeping x < 1:
+    the full DDP step from x = 0 crosses the wall (infinite cost)."""
+    x, u = ca.SX.sym("x", 1), ca.SX.sym("u", 1)
+    track = ca.sumsqr(x - 2) + 0.01 * ca.sumsqr(u)
+    model = build_model("wall_probe", x, u, ca.SX.sym("r", 0), x + 0.1 * u,
+                        {"track": track, "barrier": -mu * ca.log(1 - x[0])},
+                        ca.SX.sym("rT", 0), {"end": 10 * ca.sumsqr(x - 2) - mu * ca.log(1 - x[0])})
+    inf = np.full((T, 1), np.inf)
+    return OCP(model, np.zeros(1), np.zeros((T, 0)), np.zeros(0), -inf, inf, slack=lambda xs: 1.0 - xs[:, 0])
+
+
+def test_linearised_rollout_is_the_derivative_of_the_rollout_in_alpha():
+    """The fraction-to-boundary rule's first-order rollout equals d x(alpha) / d alpha at 0 of the
+    real (nonlinear) forward pass, by central differences."""
+    from chddp_opt.ddp import _dims, _linear_rollout
+
+    _, ocp = unicycle_ocp(30)
+    data = ocp.create_data()
+    rng = np.random.default_rng(0)
+    ws = rng.normal(size=(30, 2)) * 0.3
+    xs, _, _ = data.simulate(ws)
+    data.derivatives(xs, ws)
+    k, K = rng.normal(size=(30, 2)), rng.normal(size=(30, 2, 3)) * 0.2
+    dx = np.empty_like(xs)
+    _linear_rollout(data.D, k, K, *_dims(3, 2), dx)
+    h = 1e-6
+    plus, minus = data.rollout(xs, ws, k, K, h)[0], data.rollout(xs, ws, k, K, -h)[0]
+    np.testing.assert_allclose(dx, (plus - minus) / (2 * h), rtol=1e-6, atol=1e-7)
+
+
+def test_cheaper_line_searches_reach_the_same_optimum_with_fewer_rollouts():
+    """Adaptive first step and fraction to the boundary: the same optimum of a barrier problem
+    (x stays below the wall at every accepted iterate), with fewer line-search rollouts."""
+    ocp = _wall_ocp()
+    T = ocp.T
+    runs = {}
+    for name, extra in (("tassa", {}), ("adaptive", dict(alpha_start="adaptive")),
+                        ("boundary", dict(fraction_to_boundary=0.995)),
+                        ("both", dict(alpha_start="adaptive", fraction_to_boundary=0.995))):
+        seen = []
+        opts = DDPOptions(max_iter=300, stop="expected", tol_expected=1e-10, mu_init=1e-6, **extra)
+        res = solve_ddp(ocp, np.zeros((T, 1)), opts, accept=lambda xn, wn: seen.append(xn) or True)
+        assert res.status is Status.CONVERGED, name
+        assert all(np.all(x[:, 0] < 1.0) for x in seen)
+        assert res.rollouts == sum(h.trials for h in res.history)
+        runs[name] = res
+    ref = runs["tassa"]
+    for name, res in runs.items():
+        assert res.cost == pytest.approx(ref.cost, rel=1e-7), name
+        np.testing.assert_allclose(res.xs, ref.xs, atol=1e-4)
+    # the default search starts every iteration at alpha = 1, outside the barrier's domain
+    assert ref.history[0].trials > 1
+    for name in ("adaptive", "boundary", "both"):
+        assert runs[name].rollouts < ref.rollouts, (name, runs[name].rollouts, ref.rollouts)
+    # the boundary rule's first trial stays inside to first order: the first iteration is accepted
+    # at its first trial
+    assert runs["boundary"].history[0].trials == 1 and runs["boundary"].history[0].accepted
