@@ -28,7 +28,7 @@ from matplotlib.patches import Rectangle  # noqa: E402
 
 from .regions import polytope_vertices  # noqa: E402
 
-__all__ = ["plot_solution", "animate_solution", "plot_history", "plot_rollouts",
+__all__ = ["plot_solution", "animate_solution", "plot_history", "plot_rollouts", "plot_scaling",
            "OBSTACLE_COLOR", "REGION_COLOR", "SEED_COLOR", "START_COLOR", "GOAL_COLOR",
            "BACKGROUND_COLOR", "mode_color"]
 
@@ -581,4 +581,58 @@ def plot_rollouts(path: str | os.PathLike, env_workspace: Workspace, obstacles: 
     if title:
         fig.suptitle(title)
     fig.subplots_adjust(left=0.06, right=0.98, top=0.88 if title else 0.93, bottom=0.2, wspace=0.25)
+    return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))
+
+
+# --------------------------------------------------------------------------------------------
+# scaling study (chddp reproduce): quantities against a size on log-log axes, fitted power laws
+# --------------------------------------------------------------------------------------------
+
+def plot_scaling(path: str | os.PathLike, panels: Sequence[dict], *, title: str = "",
+                 panel_size: tuple[float, float] = (4.4, 3.6), dpi: int = 100) -> str:
+    """Write a PNG with one axes per panel, side by side: series against a size, with fitted
+    power laws. Returns the path.
+
+    panels: dicts with ``sizes`` ((K,) positive numbers), ``series`` ({label: (K,) values}; NaN or
+    non-positive values are left out on log axes), ``xlabel``, ``ylabel``, ``title`` (str),
+    ``log`` (bool, default True: log-log axes) and ``fit`` ({label: exponent p} for series to draw
+    a dashed least-squares line ``c size^p`` through, in log space; the legend shows p).
+    """
+    k = max(1, len(panels))
+    fig = Figure(figsize=(panel_size[0] * k, panel_size[1]), dpi=dpi)
+    for i, panel in enumerate(panels or [dict(sizes=[], series={})]):
+        ax = fig.add_subplot(1, k, i + 1)
+        sizes = np.asarray(panel.get("sizes", []), float)
+        log = bool(panel.get("log", True))
+        fits = panel.get("fit", {}) or {}
+        for j, (label, values) in enumerate((panel.get("series") or {}).items()):
+            v = np.asarray(values, float)
+            ok = np.isfinite(v) & np.isfinite(sizes) & ((v > 0) & (sizes > 0) if log else True)
+            color = mode_color(j)
+            p = fits.get(label)
+            shown = f"{label} (p = {p:.2f})" if p is not None else label
+            ax.plot(sizes[ok], v[ok], "o-", color=color, linewidth=1.4, markersize=4, label=shown, zorder=3)
+            if p is not None and ok.sum() >= 2:
+                x, y = np.log(sizes[ok]), np.log(v[ok])
+                c = float(np.mean(y - p * x))  # the intercept of the fixed-slope least-squares line
+                xx = np.linspace(x.min(), x.max(), 20)
+                ax.plot(np.exp(xx), np.exp(c + p * xx), "--", color=color, linewidth=1.0, alpha=0.8, zorder=2)
+        if log:
+            from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+            ax.set_xscale("log")
+            ax.set_yscale("log")
+            if len(sizes):  # label the measured sizes themselves, not powers of ten
+                ax.set_xticks(sizes[np.isfinite(sizes) & (sizes > 0)])
+                ax.xaxis.set_major_formatter(ScalarFormatter())
+                ax.xaxis.set_minor_formatter(NullFormatter())
+        ax.set_xlabel(str(panel.get("xlabel", "")))
+        ax.set_ylabel(str(panel.get("ylabel", "")))
+        ax.set_title(str(panel.get("title", "")), fontsize=9)
+        ax.grid(True, which="both", alpha=0.3)
+        if panel.get("series"):
+            ax.legend(fontsize=7)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
     return _atomic_save(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi))

@@ -41,10 +41,12 @@ job raised or its worker died ``retries + 1`` times, or ``timeout`` past the har
 ``mode_switches``, ``shortest_segment``, ``horizon``, ``reached_goal``, ``collision_free``,
 ``min_clearance``, ``goal_error``, ``cost_terms``, ``timings``, ``iterations`` (JSON text),
 ``time_total`` (the method's own total seconds), ``reason``, ``error`` (exception type and
-message, one line), and bookkeeping: ``attempts``, ``wall_s``, ``worker`` (host:pid),
-``worker_jobs`` (jobs that worker process had run, this one included), ``models_loaded``
-(compiled model libraries that job had to load: 0 once the worker is warm), ``finished_at``,
-``version``; ``trajectory`` (JSON ``{x, u, mode}``) when the sweep keeps trajectories.
+message, one line), ``origin``, ``start_cost``, ``start_switches`` (kdrrt+chddp: which plan was
+returned, and the cost and switches of the KDRRT plan it started from), and bookkeeping:
+``attempts``, ``wall_s``, ``worker`` (host:pid), ``worker_jobs`` (jobs that worker process had
+run, this one included), ``models_loaded`` (compiled model libraries that job had to load: 0 once
+the worker is warm), ``finished_at``, ``version``; ``trajectory`` (JSON ``{x, u, mode}``) when
+the sweep keeps trajectories.
 
 Design choices:
 
@@ -102,7 +104,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 __all__ = ["Sweep", "Job", "SweepError", "SweepReport", "load_sweep", "parse_sweep", "run_job", "run_sweep",
-           "read_table", "warm_worker", "WarmWorker", "summarise", "format_summary", "add_parser", "run",
+           "read_table", "run_jobs", "warm_worker", "WarmWorker", "summarise", "format_summary", "add_parser", "run",
            "PROBLEM_FIELDS", "TABLE_COLUMNS"]
 
 #: problem fields a sweep may vary directly
@@ -114,7 +116,8 @@ _ALLOWED_KEYS = ("name", "problems", "methods", "seeds", "time_limit", "timeout"
 #: the fixed columns of the table, in order (``param.NAME`` columns go after ``seed``)
 TABLE_COLUMNS = ("key", "sweep", "problem", "path", "method", "seed", "status", "success", "cost", "switching",
                  "mode_switches", "shortest_segment", "horizon", "reached_goal", "collision_free", "min_clearance",
-                 "goal_error", "cost_terms", "timings", "iterations", "time_total", "reason", "error", "attempts",
+                 "goal_error", "cost_terms", "timings", "iterations", "time_total", "reason", "error", "origin",
+                 "start_cost", "start_switches", "attempts",
                  "wall_s", "worker", "worker_jobs", "models_loaded", "finished_at", "version")
 #: columns that depend on the machine, the backend or the moment (not on the job's inputs)
 RUN_COLUMNS = ("timings", "time_total", "attempts", "wall_s", "worker", "worker_jobs", "models_loaded",
@@ -122,7 +125,7 @@ RUN_COLUMNS = ("timings", "time_total", "attempts", "wall_s", "worker", "worker_
 _FAILED = ("error", "timeout")
 #: text columns (read back from CSV as text whatever they look like)
 _STRING_COLUMNS = ("key", "sweep", "problem", "path", "method", "status", "goal_error", "cost_terms", "timings",
-                   "iterations", "reason", "error", "worker", "finished_at", "version", "trajectory")
+                   "iterations", "reason", "error", "origin", "worker", "finished_at", "version", "trajectory")
 
 
 class SweepError(ValueError):
@@ -518,7 +521,7 @@ def _empty_outcome() -> dict:
     return dict(status="error", success=False, cost=math.nan, switching=math.nan, mode_switches=None,
                 shortest_segment=None, horizon=None, reached_goal=False, collision_free=False,
                 min_clearance=math.nan, goal_error="[]", cost_terms="{}", timings="{}", iterations="{}",
-                time_total=math.nan, reason="", error="")
+                time_total=math.nan, reason="", error="", origin="", start_cost=math.nan, start_switches=None)
 
 
 def failure_row(job: Job, status: str, error: str, attempts: int = 1, wall_s: float = math.nan) -> dict:
@@ -561,6 +564,11 @@ def run_job(job: Job) -> dict:
                    min_clearance=float(r.min_clearance), goal_error=_json(np.asarray(r.goal_error, float)),
                    cost_terms=_json(terms), timings=_json(r.timings), iterations=_json(r.iterations),
                    time_total=float(r.timings.get("total", math.nan)), reason=str(r.reason), error="")
+        start = r.extra.get("kdrrt") if isinstance(r.extra, dict) else None  # kdrrt+chddp: the plan it refined
+        row.update(origin=str(r.extra.get("origin") or "") if isinstance(r.extra, dict) else "",
+                   start_cost=float(start["cost"]) if start and start.get("cost") is not None else math.nan,
+                   start_switches=int(start["mode_switches"]) if start and start.get("mode_switches") is not None
+                   else None)
         if job.trajectory:
             row["trajectory"] = _json(dict(x=np.round(r.xs, 9), u=np.round(r.us, 9),
                                            mode=np.asarray(r.modes, int)))
@@ -688,7 +696,7 @@ def read_table(path: str | os.PathLike, csv: bool | None = None) -> list[dict]:
     rows = table.to_pylist()
     for r in rows:  # CSV gives empty cells for missing values
         for k, v in r.items():
-            if v is None and k in ("cost", "switching", "min_clearance", "time_total", "wall_s"):
+            if v is None and k in ("cost", "switching", "min_clearance", "time_total", "wall_s", "start_cost"):
                 r[k] = math.nan
     return rows
 
@@ -704,7 +712,8 @@ def _schema(rows: list[dict], param_types: dict):
                  mode_switches=pa.int64(), shortest_segment=pa.int64(), horizon=pa.int64(),
                  reached_goal=pa.bool_(), collision_free=pa.bool_(), min_clearance=pa.float64(),
                  goal_error=pa.string(), cost_terms=pa.string(), timings=pa.string(), iterations=pa.string(),
-                 time_total=pa.float64(), reason=pa.string(), error=pa.string(), attempts=pa.int64(),
+                 time_total=pa.float64(), reason=pa.string(), error=pa.string(), origin=pa.string(),
+                 start_cost=pa.float64(), start_switches=pa.int64(), attempts=pa.int64(),
                  wall_s=pa.float64(), worker=pa.string(), worker_jobs=pa.int64(), models_loaded=pa.int64(),
                  finished_at=pa.string(), version=pa.string())
     names = list(fixed)[:6]
@@ -723,11 +732,13 @@ def _schema(rows: list[dict], param_types: dict):
     return pa.schema(fields)
 
 
-def _param_types(sweep: Sweep) -> dict:
+def _param_types(parameters: Sequence[tuple[str, Sequence]]) -> dict:
+    """pyarrow types of the ``param.NAME`` columns from each parameter's values: bool, int64,
+    float64 (numbers), else string (JSON text for lists and mappings)."""
     import pyarrow as pa
 
     out = {}
-    for name, values in sweep.parameters:
+    for name, values in parameters:
         vals = [_column_value(v) for v in values]
         if all(isinstance(v, bool) for v in vals):
             t = pa.bool_()
@@ -1026,20 +1037,38 @@ def run_sweep(sweep: Sweep | str | os.PathLike, out: str | os.PathLike | None = 
     in this process with each new row after it is in the table; on_worker: with each local worker's
     pid when it starts. Raises SweepError on bad input (one line).
     """
-    t0 = time.perf_counter()
     if not isinstance(sweep, Sweep):
         sweep = load_sweep(sweep)
+    out = Path(out) if out is not None else Path("out") / "sweeps" / (sweep.name + (".csv" if csv else ".parquet"))
+    return run_jobs(sweep.jobs(), out, name=sweep.name, workers=workers, scheduler=scheduler, csv=csv,
+                    retry_errors=retry_errors, progress=progress, on_row=on_row, on_worker=on_worker,
+                    timeout=sweep.timeout, retries=sweep.retries, param_types=_param_types(sweep.parameters))
+
+
+def run_jobs(jobs: Sequence[Job], out: str | os.PathLike, *, name: str = "jobs", workers: int | None = None,
+             scheduler: Any = None, csv: bool | None = None, retry_errors: bool = False, progress: bool | None = None,
+             on_row: Callable[[dict], None] | None = None, on_worker: Callable[[int], None] | None = None,
+             timeout: float | None = None, retries: int = 1, param_types: dict | None = None) -> SweepReport:
+    """Run any list of jobs (for example the union of several sweeps' :meth:`Sweep.jobs`) into one
+    table, as :func:`run_sweep` does. param_types: pyarrow types of the ``param.*`` columns (default:
+    from the jobs' values)."""
+    t0 = time.perf_counter()
+    jobs = list(jobs)
     if workers is not None and (isinstance(workers, bool) or int(workers) < 1):
         raise SweepError("workers", f"must be >= 1, got {workers}")
-    out = Path(out) if out is not None else Path("out") / "sweeps" / (sweep.name + (".csv" if csv else ".parquet"))
+    out = Path(out)
     if out.exists() and out.is_dir():
         raise SweepError("out", f"{out} is a folder, not a table file")
     csv = _is_csv(out, csv)
-    jobs = sweep.jobs()
     keys = [j.key for j in jobs]
     if len(set(keys)) != len(keys):
         raise SweepError("parameters", "two grid points give the same job (a value is listed twice?)")
-    param_types = _param_types(sweep)
+    if param_types is None:
+        values: dict[str, list] = {}
+        for j in jobs:
+            for k, v in j.params:
+                values.setdefault(k, []).append(v)
+        param_types = _param_types(tuple(values.items()))
     version = _version()
     with _Lock(out):
         old = read_table(out, csv)
@@ -1047,7 +1076,7 @@ def run_sweep(sweep: Sweep | str | os.PathLike, out: str | os.PathLike | None = 
         todo = [j for j in jobs if j.key not in done]
         order = {k: i for i, k in enumerate(keys)}
         rows: dict[str, dict] = {r["key"]: r for r in old if r["key"] in done}
-        bar = _bar(len(todo), progress, sweep.name)
+        bar = _bar(len(todo), progress, name)
         counts = dict(ran=0, failed=0)
 
         def emit(row: dict) -> None:
@@ -1080,7 +1109,7 @@ def run_sweep(sweep: Sweep | str | os.PathLike, out: str | os.PathLike | None = 
                     else:
                         backend = f"{n} local processes"
                         warm_worker(variants)  # compile each variant once, here, before the workers load it
-                        _run_local(todo, n, sweep.timeout, sweep.retries, emit, variants, on_worker)
+                        _run_local(todo, n, timeout, retries, emit, variants, on_worker)
             elif not out.exists():
                 write_table(out, _ordered(rows, order), param_types, csv)
         finally:
