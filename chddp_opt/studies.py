@@ -24,8 +24,9 @@ Parts (all by default):
 Every solve of the first two parts is a job of :mod:`chddp_opt.sweep` in one table
 (``DATA/runs.parquet``): parallel local processes, compiled code warmed once per worker, and a
 killed reproduction resumes where it stopped (finished jobs are skipped). ``--out DIR`` gets
-``results.md`` (the numbers, the checks, how to regenerate) and ``figures/*.png``; ``DATA`` (default
-``out/reproduce``, or ``out/reproduce-fast``) gets the runs table and ``reproduce.json``.
+``results.md`` (the numbers, the checks, how to regenerate) and ``figures/*.png``; ``--data DIR``
+(default ``out/reproduce/data``, or ``out/reproduce-fast/data``) gets the runs table and
+``reproduce.json``. ``chddp reproduce --out docs`` regenerates the committed ``docs/results.md``.
 
 ``--fast`` (the test suite runs it): 3 KDRRT seeds, one refinement problem with 2 seeds, two
 homotopy classes, and small scaling points (obstacle fields timed up to the regions only, two
@@ -521,12 +522,13 @@ def reproduce(config: ReproduceConfig = FULL, out: str | os.PathLike | None = No
               data: str | os.PathLike | None = None, *, progress: bool | None = None) -> ReproduceReport:
     """Run the reproduction; write ``OUT/results.md`` and ``OUT/figures/*.png`` (OUT default
     ``out/reproduce`` or ``out/reproduce-fast``) and ``DATA/runs.parquet`` + ``DATA/reproduce.json``
-    (DATA default: OUT/data). Returns the report (its ``headline`` is the --fast check)."""
+    (DATA default: ``out/reproduce[-fast]/data``, whatever OUT is). Returns the report (its
+    ``headline`` is the --fast check)."""
     t0 = time.perf_counter()
     cfg = config
     default = Path("out") / ("reproduce-fast" if cfg.fast else "reproduce")
     out = Path(out) if out is not None else default
-    data = Path(data) if data is not None else out / "data"
+    data = Path(data) if data is not None else default / "data"  # not under OUT: OUT may be docs/
     fig_dir = out / "figures"
     fig_dir.mkdir(parents=True, exist_ok=True)
     data.mkdir(parents=True, exist_ok=True)
@@ -614,7 +616,8 @@ def add_parser(subparsers) -> argparse.ArgumentParser:
                                           "results.md and figures.")
     p.add_argument("--fast", action="store_true", help="few seeds, short limits, small scaling points (minutes)")
     p.add_argument("--out", default=None, help="folder for results.md and figures/ (default out/reproduce[-fast])")
-    p.add_argument("--data", default=None, help="folder for the runs table and reproduce.json (default OUT/data)")
+    p.add_argument("--data", default=None,
+                   help="folder for the runs table and reproduce.json (default out/reproduce[-fast]/data)")
     p.add_argument("--workers", type=int, default=None, help="local processes (default: CPU count)")
     p.add_argument("--parts", default=",".join(PARTS), help=f"comma-separated parts (default: {','.join(PARTS)})")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")

@@ -1019,7 +1019,8 @@ def _version() -> str:
                                capture_output=True, text=True, timeout=10).stdout.strip()
         commit = head + ("+dirty" if dirty else "")
     except (OSError, subprocess.SubprocessError):
-        commit = ""
+        # not a git checkout (an exported snapshot, an installed wheel): CHDDP_COMMIT may name it
+        commit = os.environ.get("CHDDP_COMMIT", "")
     return f"{chddp_opt.__version__} {commit}".strip()
 
 

@@ -20,7 +20,7 @@ from chddp_opt import sweep as sw
 @pytest.fixture(scope="module")
 def fast(tmp_path_factory):
     out = tmp_path_factory.mktemp("reproduce")
-    report = studies.reproduce(studies.FAST, out, progress=False)
+    report = studies.reproduce(studies.FAST, out, out / "data", progress=False)
     return out, report
 
 
@@ -83,7 +83,7 @@ def test_homotopy_figure_shows_several_classes(fast):
 
 def test_rerun_reuses_the_runs(fast):
     out, report = fast
-    again = studies.reproduce(replace(studies.FAST, parts=("comparison",)), out, progress=False)
+    again = studies.reproduce(replace(studies.FAST, parts=("comparison",)), out, out / "data", progress=False)
     expected = len(studies.FAST.problems) * (1 + studies.FAST.kdrrt_seeds)
     assert again.runs["ran"] == 0 and again.runs["skipped"] == expected
     assert [c["ratio"] for c in again.comparison] == [c["ratio"] for c in report.comparison]
