@@ -3,8 +3,9 @@
 For each problem the pipeline's answer is held against IPOPT started from it with the same modes
 (:mod:`chddp_opt.polish`): with the same per-segment regions stage 2 ended on as constraints
 (``gap_regions_pct``: how far stage 2 is from a local optimum of its own problem) and with the
-exact convex-piece geometry (``gap_exact_pct``: how far from a local optimum of the problem with
-the true obstacles). Both IPOPT solutions are re-simulated and exactly checked.
+exact convex-piece geometry and the same clearance stage 2 keeps (``gap_exact_pct``: how far from
+a local optimum of the problem with the true obstacles). Both IPOPT solutions are re-simulated
+and exactly checked.
 """
 
 from __future__ import annotations
@@ -35,18 +36,19 @@ def quality(paths=None, options=None, exact_radius: float = 1.5) -> list[dict]:
     from .pipeline import SolveOptions, solve
     from .problem import load_problem
 
+    options = options or SolveOptions()
     rows = []
     for path in paths or shipped_problems():
         problem = load_problem(path)
         t = time.perf_counter()
-        result = solve(problem, options or SolveOptions())
+        result = solve(problem, options)
         seconds = time.perf_counter() - t
         system, env = problem.make_system(), problem.environment()
         row = dict(problem=problem.name, success=result.success, cost=round(result.cost, 6),
                    switching=round(result.cost_terms.get("switching", 0.0), 6),
                    mode_switches=result.mode_switches, shortest_segment=result.shortest_segment,
                    reversals=reversals(system, result.modes), horizon=result.horizon,
-                   seconds=round(seconds, 3))
+                   min_clearance=round(result.min_clearance, 6), seconds=round(seconds, 3))
         if result.success:
             best = min((c for c in result.candidates if c.success and np.array_equal(c.us, result.us)),
                        key=lambda c: c.cost, default=None)
@@ -56,7 +58,8 @@ def quality(paths=None, options=None, exact_radius: float = 1.5) -> list[dict]:
                 regions = segment_separating_regions(env, verts)[0]
             args = (system, env, problem.start, problem.goal, problem.goal_tolerance, result.us, result.modes)
             reg = polish(*args, constraints="regions", regions=regions, segments=np.arange(result.horizon))
-            exact = polish(*args, constraints="exact", radius=exact_radius)
+            clearance = max(1e-4, options.stage2.clearance_for(system))
+            exact = polish(*args, constraints="exact", radius=exact_radius, margin=clearance)
             row.update(gap_regions_pct=round(100 * (result.cost - reg.cost) / abs(result.cost), 3),
                        regions_ipopt=reg.status, regions_ipopt_collision_free=reg.collision_free,
                        gap_exact_pct=round(100 * (result.cost - exact.cost) / abs(result.cost), 3),

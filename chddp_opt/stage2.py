@@ -56,6 +56,13 @@ class Stage2Options:
         tol_outer: stop once mu is at barrier_min and a run improves the objective by less than
             this, relative.
         pieces_per_segment: nearest convex obstacle pieces that bound each segment's region.
+        clearance: metres the footprint keeps from obstacles and walls (every region is shrunk by
+            it; while the current trajectory is closer, by as much as keeps it strictly inside,
+            so the runs approach it). 0 gives the contact-hugging optimum, which collides under
+            the slightest disturbance; None: ``clearance_fraction`` x the footprint's
+            circumradius (5.3 cm for the 0.5 m box; 0 for a point). Measured (README): at 5 cm
+            every shipped box plan reaches the goal without collision in 100 of 100 disturbed
+            closed-loop rollouts, at 0 m only 0-77 %, for 0.8-3.7 % more cost.
         regions: ``"around"`` -- each segment's region is grown around it between DDP runs
             (separating half-planes at the nearby obstacle pieces: first-order exact free space,
             so stage 2 reaches a local optimum of the exact-geometry problem); ``"iris"`` -- each
@@ -79,6 +86,8 @@ class Stage2Options:
     max_outer: int = 8
     tol_outer: float = 1e-5
     pieces_per_segment: int = 12
+    clearance: float | None = None
+    clearance_fraction: float = 0.15
     regions: str = "around"
     region_test: RegionTest = RegionTest.VERTICES
     restoration_weights: tuple[float, ...] = (1e3, 3e4)
@@ -92,6 +101,14 @@ class Stage2Options:
             raise ValueError(f"regions: 'around' or 'iris', got {self.regions!r}")
         if not 0 < self.barrier_min <= self.barrier_init or not 0 < self.barrier_factor < 1:
             raise ValueError("barrier: need 0 < barrier_min <= barrier_init and 0 < barrier_factor < 1")
+        if self.clearance is not None and not (self.clearance >= 0 and np.isfinite(self.clearance)):
+            raise ValueError(f"clearance: must be >= 0 metres, got {self.clearance}")
+        if not 0 <= self.clearance_fraction < 1:
+            raise ValueError(f"clearance_fraction: must be in [0, 1), got {self.clearance_fraction}")
+
+    def clearance_for(self, system: HybridSystem) -> float:
+        """The clearance (m) stage 2 keeps for this system (see ``clearance``)."""
+        return self.clearance_fraction * system.circumradius if self.clearance is None else float(self.clearance)
         if self.max_outer < 1 or self.pieces_per_segment < 0 or self.tol_outer < 0:
             raise ValueError("max_outer >= 1, pieces_per_segment >= 0 and tol_outer >= 0 needed")
         if not all(w > 0 for w in self.restoration_weights):
@@ -391,10 +408,11 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
 
     def ocp_for(regions: RegionSet, seg: np.ndarray, weight: float, mu: float, margin: float = 0.0) -> OCP:
         faces = faces_for(regions, seg)
-        before = np.concatenate([seg[:1], seg[:-1]])  # knot t: segments t-1 and t
-        rows_before, rows_after = regions.padded(before, faces, margin), regions.padded(seg, faces, margin)
+        # knot t: segments t-1 and t
+        rows_after = regions.padded(seg, faces, margin)
+        rows_before = np.concatenate([rows_after[:1], rows_after[:-1]])  # the same rows, one knot later
         params = np.hstack([P, rows_before, rows_after, np.full((T, 1), weight), np.full((T, 1), mu)])
-        last = regions.padded(seg[-1:], faces, margin)
+        last = rows_after[-1:]
         terminal = np.concatenate([goal, tol, last[0], [mu]]).astype(float)
         # one model per mode (each knot evaluates only its own mode's dynamics); the all-modes
         # model fixes the layout and serves CasADi's mapped fallback
@@ -435,6 +453,7 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
 
     iterates = [xs]
     radius = system.circumradius
+    clearance = options.clearance_for(system)
     ith = system.pose[2]
     state = {}  # the current outer run's per-segment region rows and which of them are free sets
 
@@ -471,12 +490,13 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
 
     all_pieces = len(obstacle_pieces(feas.env)) <= options.pieces_per_segment
 
-    def regions_around(xs: np.ndarray) -> tuple[RegionSet, RegionSet, np.ndarray]:
+    def regions_around(xs: np.ndarray) -> tuple[RegionSet, RegionSet, np.ndarray, bool]:
         """Each segment's region for the next DDP run (see ``Stage2Options.regions``): grown
         around it (a free set when every obstacle piece bounds it) or an IRIS region; where the
         segment's straight hull touches a piece (a rotating sweep can clear what the straight
         hull does not) an IRIS region holding it, else the workspace box. Returns the regions,
-        the same shrunk by a sagitta margin (what the barrier uses) and the free mask (T,)."""
+        the same shrunk by the clearance and a sagitta margin (what the barrier uses), the free
+        mask (T,) and whether the full clearance could be applied everywhere."""
         nonlocal feas
         walls_A, walls_b = workspace_halfspaces(feas.env)
         if options.regions == "iris":
@@ -501,27 +521,30 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         # elsewhere the region is the workspace box alone: the exact check in the line search
         # keeps those few segments free
         full = RegionSet(tuple(A), tuple(b), 0.0, 0.0, 0.0, n_iris=0)
-        # shrink each region by twice its segment's rotation sagitta (at most half the current
-        # slack, so the start stays strictly inside), so that the barrier keeps the swept
-        # footprint inside and implied_free holds near walls
+        # shrink each region by the clearance plus twice its segment's rotation sagitta (so that
+        # the barrier keeps the swept footprint inside and implied_free holds near walls), but
+        # never so far that the current trajectory leaves it: the barrier needs a strictly
+        # feasible start, and the next run can take the rest
         F = faces_for(full, np.arange(T))
         rows = full.padded(np.arange(T), F)
         slack = segment_slack(rows[:, :2 * F].reshape(T, F, 2), rows[:, 2 * F:], xs)
-        margin = np.clip(np.minimum(2 * sagitta(xs) + 1e-9, 0.5 * slack), 0.0, None)
+        want = clearance + 2 * sagitta(xs) + 1e-9
+        room = slack - np.minimum(1e-3, 0.5 * slack)
+        margin = np.clip(np.minimum(want, room), 0.0, None)
         shrunk = replace(full, b=tuple(bt - mt * np.linalg.norm(At, axis=1) for At, bt, mt in zip(A, b, margin)))
-        return full, shrunk, free
+        return full, shrunk, free, bool(np.all(margin >= clearance))
 
     seg = np.arange(T)
     mu = options.barrier_init
     start_us = us
-    best, best_j, runs, iterations = None, np.inf, [], 0
+    best, best_j, runs, iterations, best_clear = None, np.inf, [], 0, False
     j_prev = np.inf
     timed_out = False
     for k in range(options.max_outer):
         if k > 0 and deadline is not None and time.perf_counter() > deadline:
             timed_out = True
             break
-        full, regions, free = regions_around(xs)
+        full, regions, free, clear = regions_around(xs)
         ocp = ocp_for(regions, seg, 0.0, mu)
         F = faces_for(full, seg)
         rows = full.padded(seg, F)
@@ -531,8 +554,9 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         runs.append(res.status.value)
         us, xs = res.ws, res.xs
         j = objective(res)
-        if j < best_j:
-            best, best_j, best_regions = res, j, regions
+        # the best run among those that keep the full clearance (any run until one does)
+        if (clear and not best_clear) or (clear == best_clear and j < best_j):
+            best, best_j, best_regions, best_clear = res, j, regions, clear
         done = mu <= options.barrier_min * (1 + 1e-12) and j_prev - j <= options.tol_outer * abs(j_prev)
         j_prev = j
         if done:

@@ -179,11 +179,18 @@ def test_stage2_never_increases_objective(stage2_records, name):
     ran = [r for r in runs if r["result"].ddp is not None]
     assert len(ran) >= len(result.candidates), f"{name}: stage 2 ran on too few candidates"
     args = (system, problem.start, problem.goal, problem.goal_tolerance)
+    env = problem.environment()
+    clearance = Stage2Options().clearance_for(system)
+    clear = lambda xs: check_trajectory(env, system.footprint, system.config(xs)).min_clearance
     for r in ran:
         s2 = r["result"]
         j0, _ = evaluate(*args, s2.start_us, r["modes"])
         j1, _ = evaluate(*args, s2.ddp.ws, r["modes"])
-        assert j1 <= j0 + 1e-9 * max(1.0, abs(j0)), f"{name}: stage 2 raised the objective {j0} -> {j1}"
+        xs0 = system.rollout(problem.start, s2.start_us, r["modes"])
+        if clear(xs0) >= clearance:  # a start that already keeps the clearance is never made worse
+            assert j1 <= j0 + 1e-9 * max(1.0, abs(j0)), f"{name}: stage 2 raised the objective {j0} -> {j1}"
+        else:  # else the objective may rise by what keeping the clearance costs
+            assert clear(s2.ddp.xs) >= clearance - 1e-6, f"{name}: the clearance was not reached"
         # the returned trajectory is the start or one of the accepted, checked iterates
         assert any(np.allclose(s2.ddp.xs, x, atol=1e-12) for x in s2.iterates)
     for c in result.candidates:

@@ -69,8 +69,12 @@ def test_stage2_is_a_local_optimum_of_its_constrained_problem(box_result):
     assert pz.converged, pz.status
     assert pz.cost <= result.cost * (1 + 1e-9)  # a feasible start: IPOPT never ends higher
     assert (result.cost - pz.cost) / result.cost < 1e-3, (result.cost, pz.cost)
-    # with the true obstacle geometry, little is left as well: the regions follow the trajectory
-    ex = polish(system, env, problem.start, problem.goal, problem.goal_tolerance, result.us, result.modes, "exact")
+    # with the true obstacle geometry (and the same clearance) little is left as well: the
+    # regions follow the trajectory
+    clearance = SolveOptions().stage2.clearance_for(system)
+    assert result.min_clearance >= clearance - 1e-6
+    ex = polish(system, env, problem.start, problem.goal, problem.goal_tolerance, result.us, result.modes, "exact",
+                margin=clearance)
     assert ex.collision_free
     assert (result.cost - ex.cost) / result.cost < 1e-2, (result.cost, ex.cost)
 
