@@ -11,7 +11,14 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e ".[test]"
 	touch $@
 
-install: $(VENV)/.installed
+# numba compiles the DDP kernels once per state/control size (3-4 s each, 20-40 s in all): done
+# here, for every size the shipped systems use, so that neither `make demo` nor a first
+# `chddp solve` pays it; redone when the kernels' source changes (numba's cache would be stale)
+$(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py
+	$(PY) -c "from chddp_opt import bench; print('numba kernels compiled (s per n x m):', bench.warm_up())"
+	touch $@
+
+install: $(VENV)/.installed $(VENV)/.warm
 
 demo: install  ## solve a shipped cluttered box-pushing problem and write its figures to out/demo
 	$(VENV)/bin/chddp solve problems/box_medium.yaml --out out/demo --plot --animate

@@ -159,7 +159,9 @@ def speed(horizons=(100, 200, 400, 1000, 2000), repeats: int = 15,
 
 def kernel_sizes(systems=None) -> list[tuple[int, int]]:
     """(n, m) of the DDP solves the pipeline makes for each registered system (default: all):
-    stage 1 with the relaxed modes (m = controls + modes), stage 2 with the controls alone."""
+    stage 1 with the relaxed modes as controls and the previous knot's modes in the state (its
+    switching term: n + modes, m = controls + modes), stage 2 with the system's state and
+    controls."""
     from .systems import available_systems
 
     sizes = set()
@@ -167,7 +169,7 @@ def kernel_sizes(systems=None) -> list[tuple[int, int]]:
         s = make_system(name)
         sizes.add((s.n, s.m))
         if s.n_modes > 1:
-            sizes.add((s.n, s.m + s.n_modes))
+            sizes.add((s.n + s.n_modes, s.m + s.n_modes))
     return sorted(sizes)
 
 
@@ -285,6 +287,15 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None) -> lis
 _COLD_SCRIPT = """
 import json, sys, time
 t0 = time.perf_counter()
+import chddp_opt.compiled as cc
+builds = []
+real = cc._build
+def timed(fs, folder, lib, c):
+    t = time.perf_counter()
+    out = real(fs, folder, lib, c)
+    builds.append(time.perf_counter() - t)
+    return out
+cc._build = timed
 from chddp_opt.pipeline import SolveOptions, solve
 from chddp_opt.problem import load_problem
 t1 = time.perf_counter()
@@ -292,15 +303,32 @@ p = load_problem(sys.argv[1])
 r = solve(p, SolveOptions(cache_dir=sys.argv[2]))
 t2 = time.perf_counter()
 print(json.dumps(dict(import_s=t1 - t0, solve_s=t2 - t1, success=r.success, cost=r.cost,
-                      timings=r.timings)))
+                      timings=r.timings, compile_s=sum(builds), libraries=len(builds))))
+"""
+
+_WARM_UP_SCRIPT = """
+import json, time
+t = time.perf_counter()
+from chddp_opt import bench
+sizes = bench.warm_up()
+print(json.dumps(dict(warm_up_s=time.perf_counter() - t, sizes=sizes)))
 """
 
 
-def cold_start(path: str | None = None, python: str | None = None) -> dict:
-    """A first solve in fresh processes: ``fresh`` with empty compiled-code, numba and IRIS
-    caches (a fresh clone), then ``warm_caches`` with all three caches as the first left them
-    (a user's second command). Wall seconds of the imports, of the solve and of the whole
-    process (the interpreter's start included)."""
+def cold_start(path: str | None = None, python: str | None = None, install: bool = True) -> dict:
+    """A first solve in fresh processes, each with its own empty caches in a temporary folder:
+
+    - ``install`` (with ``install=True``): ``make install``'s numba warm-up (:func:`warm_up`)
+      in a fresh numba cache; seconds and the sizes compiled;
+    - ``fresh``: a fresh clone's first solve (``make demo``): empty compiled-code and IRIS
+      caches, the numba cache as the install left it (or empty, ``install=False``);
+      ``compile_s``: seconds in the C compiler (and its checks), ``libraries`` built;
+    - ``warm_caches``: the same command again, all caches as the first left them (a user's
+      second command).
+
+    Wall seconds of the imports, of the solve and of the whole process (the interpreter's start
+    included)."""
+    import json
     import subprocess
     import sys
     import tempfile
@@ -310,12 +338,15 @@ def cold_start(path: str | None = None, python: str | None = None) -> dict:
     with tempfile.TemporaryDirectory() as root:
         env = dict(os.environ, CHDDP_CACHE=os.path.join(root, "compiled"),
                    NUMBA_CACHE_DIR=os.path.join(root, "numba"))
-        for label in ("fresh", "warm_caches"):
+        env.pop("CHDDP_NO_COMPILE", None)
+        steps = [("install", [_WARM_UP_SCRIPT])] if install else []
+        steps += [(label, [_COLD_SCRIPT, path, os.path.join(root, "iris")]) for label in ("fresh", "warm_caches")]
+        for label, args in steps:
             t = time.perf_counter()
-            proc = subprocess.run([python or sys.executable, "-c", _COLD_SCRIPT, path, os.path.join(root, "iris")],
-                                  env=env, capture_output=True, text=True, check=True)
+            proc = subprocess.run([python or sys.executable, "-c", *args], env=env, capture_output=True, text=True,
+                                  check=True)
             wall = time.perf_counter() - t
-            row = __import__("json").loads(proc.stdout.strip().splitlines()[-1])
+            row = json.loads(proc.stdout.strip().splitlines()[-1])
             row["process_s"] = wall
             out[label] = row
     out["problem"] = path
@@ -503,3 +534,107 @@ def random_problems(systems=None, seeds: dict | None = None) -> list[dict]:
                              mode_switches=r.mode_switches, shortest_segment=r.shortest_segment,
                              horizon=r.horizon, seconds=round(time.perf_counter() - t, 3)))
     return rows
+
+
+#: line-search variants compared by :func:`stage2_line_search` (DDPOptions fields)
+LINE_SEARCHES = {
+    "tassa": dict(alpha_start="one", fraction_to_boundary=0.0),
+    "adaptive": dict(alpha_start="adaptive", fraction_to_boundary=0.0),
+    "boundary": dict(alpha_start="one", fraction_to_boundary=0.995),
+    "adaptive+boundary": dict(alpha_start="adaptive", fraction_to_boundary=0.995),
+}
+
+
+def stage2_calls(paths=None, options=None) -> list[tuple[str, tuple, dict]]:
+    """The stage-2 solves the pipeline makes on each problem (default: the shipped box problems),
+    captured as (problem name, args, kwargs) of :func:`chddp_opt.stage2.solve_stage2`, so that
+    stage 2 can be re-run alone on the same inputs."""
+    from . import pipeline
+    from .problem import load_problem
+
+    paths = paths or [p for p in shipped_problems() if os.path.basename(p).startswith("box_")]
+    calls: list[tuple[str, tuple, dict]] = []
+    real = pipeline.solve_stage2
+    for path in paths:
+        problem = load_problem(path)
+
+        def spy(*args, **kwargs):
+            calls.append((problem.name, args, kwargs))
+            return real(*args, **kwargs)
+
+        pipeline.solve_stage2 = spy
+        try:
+            pipeline.solve(problem, options or pipeline.SolveOptions())
+        finally:
+            pipeline.solve_stage2 = real
+    return calls
+
+
+def stage2_line_search(paths=None, variants=None, repeats: int = 3, calls=None) -> list[dict]:
+    """Stage 2 alone on the pipeline's own stage-2 inputs (:func:`stage2_calls`), under each
+    line-search variant (name -> DDPOptions fields, default :data:`LINE_SEARCHES`), interleaved
+    ``repeats`` times. One row per (problem, variant), summed over the problem's stage-2 solves:
+    seconds (min and median over repeats, wall and CPU), DDP iterations, accepted iterations,
+    line-search rollouts (trials), trials per accepted iteration, the objective (control + goal)
+    of each solve's result (None where its restoration failed) and whether every result passed
+    the exact collision check."""
+    from dataclasses import replace
+
+    from .ddp import HistoryCallback
+    from .stage2 import Stage2Options, solve_stage2
+
+    variants = variants or LINE_SEARCHES
+    calls = calls if calls is not None else stage2_calls(paths)
+    problems = sorted({name for name, _, _ in calls}, key=[c[0] for c in calls].index)
+
+    def run(name: str, fields: dict) -> dict:
+        wall = cpu = 0.0
+        iters = accepted = trials = 0
+        objective, free = [], True
+        for pname, args, kwargs in calls:
+            if pname != name:
+                continue
+            args = list(args)
+            base = kwargs.get("options", args[8] if len(args) > 8 else Stage2Options())
+            hist = HistoryCallback()
+            ddp = replace(base.ddp, callbacks=base.ddp.callbacks + (hist,), **fields)
+            opts = replace(base, ddp=ddp)
+            if len(args) > 8:
+                args[8] = opts
+            else:
+                kwargs = dict(kwargs, options=opts)
+            t, c = time.perf_counter(), time.process_time()
+            res = solve_stage2(*args, **kwargs)
+            wall += time.perf_counter() - t
+            cpu += time.process_time() - c
+            iters += len(hist.history)
+            accepted += sum(h.accepted for h in hist.history)
+            trials += sum(h.trials for h in hist.history)
+            if res.ddp is None:  # restoration failed: no stage-2 trajectory
+                objective.append(None)
+            else:
+                objective.append(round(res.ddp.cost_terms["control"] + res.ddp.cost_terms["goal"], 6))
+                free &= bool(args[7].exact(res.ddp.xs).collision_free)
+        return dict(wall=wall, cpu=cpu, iterations=iters, accepted=accepted, trials=trials,
+                    objective=objective, collision_free=free)
+
+    out: dict[tuple[str, str], list[dict]] = {}
+    for r in range(repeats):
+        names = list(variants)
+        names = names[r % len(names):] + names[:r % len(names)]
+        for p in problems:
+            for v in names:
+                out.setdefault((p, v), []).append(run(p, variants[v]))
+    rows = []
+    for (p, v), runs in out.items():
+        last = runs[-1]
+        rows.append(dict(problem=p, variant=v, solves=sum(1 for c in calls if c[0] == p),
+                         wall_min_s=round(min(x["wall"] for x in runs), 4),
+                         wall_median_s=round(statistics.median(x["wall"] for x in runs), 4),
+                         cpu_min_s=round(min(x["cpu"] for x in runs), 4),
+                         iterations=last["iterations"], accepted=last["accepted"], trials=last["trials"],
+                         trials_per_accepted=round(last["trials"] / max(1, last["accepted"]), 2),
+                         objective=last["objective"],
+                         objective_sum=round(sum(j for j in last["objective"] if j is not None), 6),
+                         collision_free=last["collision_free"]))
+    return sorted(rows, key=lambda r: (problems.index(r["problem"]), list(variants).index(r["variant"])))

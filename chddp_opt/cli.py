@@ -123,6 +123,11 @@ def _parser() -> argparse.ArgumentParser:
     from .compare import add_parser as _compare_parser
 
     _compare_parser(sub)
+    from .studies import add_parser as _reproduce_parser
+    from .sweep import add_parser as _sweep_parser
+
+    _sweep_parser(sub)
+    _reproduce_parser(sub)
     return p
 
 
@@ -599,7 +604,8 @@ def main(argv: list[str] | None = None) -> int:
     debug = getattr(args, "debug", False)
     with _signals(), _quiet_libraries():
         try:
-            return {"solve": _solve, "bench": _bench, "simulate": _simulate, "compare": _compare}[args.command](args)
+            commands = {"solve": _solve, "bench": _bench, "simulate": _simulate, "compare": _compare}
+            return commands[args.command](args) if args.command in commands else args.func(args)
         except KeyboardInterrupt:
             _err("chddp: interrupted")
             return EXIT_SIGINT

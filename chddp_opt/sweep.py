@@ -584,9 +584,12 @@ def run_job(job: Job) -> dict:
 
 
 def system_variants(jobs: Iterable[Job]) -> list[tuple[str, dict, float]]:
-    """The distinct (system, system_params, dt) of the jobs (what a worker warms)."""
+    """The distinct (system, system_params, dt) of the jobs that use compiled models (what a worker
+    warms; KDRRT alone uses none)."""
     seen: dict[str, tuple] = {}
     for j in jobs:
+        if j.method == "kdrrt":
+            continue
         p = j.problem
         v = (p["system"], dict(p.get("system_params") or {}), float(p.get("dt", 0.1)))
         seen.setdefault(json.dumps(v, sort_keys=True, default=str), v)
@@ -601,6 +604,8 @@ def warm_worker(variants: Sequence[tuple[str, dict, float]], options=None) -> di
     libraries loaded. Idempotent per process (a second call does nothing)."""
     if _WORKER["warm"] is not None:
         return dict(_WORKER["warm"], again=True)
+    if not variants:  # nothing compiled is needed (KDRRT jobs only)
+        return dict(seconds=0.0, libraries=0, variants=0, errors=[])
     t0, libs0 = time.perf_counter(), _loaded_libraries()
     from .bench import warm_up
     from .objective import fixed_mode_model
@@ -635,32 +640,31 @@ def warm_worker(variants: Sequence[tuple[str, dict, float]], options=None) -> di
     return dict(_WORKER["warm"])
 
 
-try:  # the Dask worker plugin (dask is a declared dependency; the local backend works without it)
-    from distributed.diagnostics.plugin import WorkerPlugin as _WorkerPluginBase
-except ImportError:  # pragma: no cover
-    _WorkerPluginBase = object
-
-
-class WarmWorker(_WorkerPluginBase):
+def WarmWorker(variants: Sequence[tuple[str, dict, float]]):
     """Dask worker plugin: :func:`warm_worker` once per worker process when it starts (restarted
-    workers included), so no job pays for loading compiled code."""
+    workers included), so no job pays for loading compiled code. Built on call, so that importing
+    this module does not import Dask (half a second on every ``chddp`` command)."""
+    from distributed.diagnostics.plugin import WorkerPlugin
 
-    name = "chddp-warm"
+    class _WarmWorker(WorkerPlugin):
+        name = "chddp-warm"
 
-    def __init__(self, variants: Sequence[tuple[str, dict, float]]):
-        self.variants = [tuple(v) for v in variants]
+        def __init__(self, variants):
+            self.variants = [tuple(v) for v in variants]
 
-    def setup(self, worker=None):  # noqa: D401 - dask's hook
-        # Dask's sampling profiler (a thread that holds every thread's frames for a moment, 100
-        # times a second) breaks the KDRRT baseline: OMPL's nanobind wrappers kept alive by a
-        # sampled frame are handed back for a reused address with the wrong type ("TypeError:
-        # __setitem__(): incompatible function arguments ... CompoundState"), in about one job in
-        # eight here. The profile is only a dashboard view, so the worker's sampler is stopped.
-        for name in ("profile", "profile-cycle"):
-            pc = getattr(worker, "periodic_callbacks", {}).get(name)
-            if pc is not None:
-                pc.stop()
-        warm_worker(self.variants)
+        def setup(self, worker=None):  # noqa: D401 - dask's hook
+            # Dask's sampling profiler (a thread that holds every thread's frames for a moment, 100
+            # times a second) breaks the KDRRT baseline: OMPL's nanobind wrappers kept alive by a
+            # sampled frame are handed back for a reused address with the wrong type ("TypeError:
+            # __setitem__(): incompatible function arguments ... CompoundState"), in about one job
+            # in eight here. The profile is only a dashboard view, so the worker's sampler is stopped.
+            for name in ("profile", "profile-cycle"):
+                pc = getattr(worker, "periodic_callbacks", {}).get(name)
+                if pc is not None:
+                    pc.stop()
+            warm_worker(self.variants)
+
+    return _WarmWorker(variants)
 
 
 # --------------------------------------------------------------------------------------------

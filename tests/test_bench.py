@@ -121,3 +121,44 @@ def test_pipeline_bench_reports_cold_and_warm():
     (r,) = rows
     assert r["success"] and r["cost_spread"] <= 1e-9 * max(1.0, abs(r["cost"]))
     assert r["warm_min_s"] <= r["warm_median_s"] and r["cold_min_s"] > 0 and r["first_s"] > 0
+
+
+@pytest.mark.parametrize("name", ["box_pushing", "dubins_gears", "hybrid_integrator"])
+def test_kernel_sizes_are_the_sizes_of_the_stage_models(name):
+    """warm_up compiles the DDP kernels for kernel_sizes: they must be the (n, m) of the models
+    the two stages solve with (a stale list compiles sizes no solve uses)."""
+    from chddp_opt.stage1 import Stage1Options, relaxed_model
+    from chddp_opt.stage2 import stage2_model
+    from chddp_opt.systems import make_system
+
+    s = make_system(name)
+    used = {(md.n, md.m) for md in (relaxed_model(s, Stage1Options()), stage2_model(s, faces=8))}
+    assert set(bench.kernel_sizes([name])) == used
+
+
+def test_stage2_line_search_reruns_the_pipelines_stage2_inputs():
+    """Stage 2 alone on what the pipeline gave it, per line-search variant: every accepted
+    iteration made at least one rollout, the results pass the exact check, and the variants end
+    at nearly the same objective (the line search changes the path, not the problem)."""
+    maze = [p for p in bench.shipped_problems() if p.endswith("integrator_maze.yaml")]
+    calls = bench.stage2_calls(maze)
+    assert calls and all(name == "integrator_maze" for name, _, _ in calls)
+    variants = {k: bench.LINE_SEARCHES[k] for k in ("tassa", "adaptive+boundary")}
+    rows = bench.stage2_line_search(variants=variants, repeats=1, calls=calls)
+    assert [r["variant"] for r in rows] == list(variants)
+    for r in rows:
+        assert r["solves"] == len(calls) and r["collision_free"]
+        assert r["trials"] >= r["accepted"] >= 1 and r["iterations"] >= r["accepted"]
+        assert r["wall_min_s"] <= r["wall_median_s"] and len(r["objective"]) == len(calls)
+    a, b = rows
+    assert b["objective_sum"] == pytest.approx(a["objective_sum"], rel=1e-3)
+
+
+@pytest.mark.slow
+def test_cold_start_compiles_once_and_the_second_command_nothing():
+    out = bench.cold_start([p for p in bench.shipped_problems() if p.endswith("integrator_maze.yaml")][0])
+    assert set(out["install"]["sizes"]) == {f"{n}x{m}" for n, m in bench.kernel_sizes()}
+    fresh, warm = out["fresh"], out["warm_caches"]
+    assert fresh["success"] and warm["success"] and warm["cost"] == pytest.approx(fresh["cost"], rel=1e-12)
+    assert fresh["libraries"] >= 1 and fresh["compile_s"] > 0
+    assert warm["libraries"] == 0 and warm["compile_s"] == 0

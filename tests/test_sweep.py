@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -43,9 +44,15 @@ GRID = dict(name="grid", problems=["small.yaml"], methods=["chddp", "kdrrt"], se
             parameters={"mode_switch_cost": [0.0, 4.0], "system_params.max_speed": [1.0, 1.5]})
 
 
+def _nan_safe(rows: list[dict]) -> list[dict]:
+    """Rows with NaN replaced by a marker, so that equal rows compare equal (NaN != NaN)."""
+    return [{k: "NaN" if isinstance(v, float) and math.isnan(v) else v for k, v in r.items()} for r in rows]
+
+
 def _inputs_and_outcomes(rows: list[dict]) -> list[dict]:
     """Rows without the columns that depend on the machine or the backend, sorted by key."""
-    return sorted(({k: v for k, v in r.items() if k not in sw.RUN_COLUMNS} for r in rows), key=lambda r: r["key"])
+    return sorted(({k: v for k, v in r.items() if k not in sw.RUN_COLUMNS} for r in _nan_safe(rows)),
+                  key=lambda r: r["key"])
 
 
 @pytest.fixture(scope="module")
@@ -78,14 +85,15 @@ def test_rerun_skips_finished_jobs(local_run, folder):
     before = sw.read_table(folder / "local.parquet")
     again = sw.run_sweep(path, folder / "local.parquet", workers=2, progress=False)
     assert (again.ran, again.skipped) == (0, 8)
-    assert sw.read_table(folder / "local.parquet") == before
+    assert _nan_safe(sw.read_table(folder / "local.parquet")) == _nan_safe(before)
     # a grown grid runs only its new points
     grown = dict(GRID, parameters=dict(GRID["parameters"], mode_switch_cost=[0.0, 4.0, 8.0]), methods=["kdrrt"])
     more = sw.run_sweep(_write(folder, "grown", grown), folder / "local.parquet", workers=1, progress=False)
     assert (more.total, more.ran, more.skipped) == (6, 2, 4)
     after = sw.read_table(folder / "local.parquet")
-    assert len(after) == 10 and {r["key"]: r for r in after if r["key"] in {b["key"] for b in before}} == \
-        {r["key"]: r for r in before}
+    assert len(after) == 10
+    by_key = lambda rows: sorted(_nan_safe(rows), key=lambda r: r["key"])  # noqa: E731
+    assert by_key([r for r in after if r["key"] in {b["key"] for b in before}]) == by_key(before)
 
 
 def test_dask_local_cluster_gives_the_same_table(local_run, folder):
@@ -113,21 +121,6 @@ def test_dask_local_cluster_gives_the_same_table(local_run, folder):
     assert _inputs_and_outcomes(rows) == _inputs_and_outcomes(local)
 
 
-def _busy(pid: int) -> bool:
-    """True when the process used CPU within 0.3 s (it is running a job, not waiting for one)."""
-    def ticks():
-        with open(f"/proc/{pid}/stat") as f:
-            fields = f.read().rsplit(")", 1)[1].split()
-        return int(fields[11]) + int(fields[12])
-    try:
-        a = ticks()
-        time.sleep(0.3)
-        return ticks() > a
-    except (OSError, IndexError):
-        return False
-
-
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 def test_killed_worker_job_is_retried_and_no_row_is_lost(folder):
     body = dict(name="kill", problems=["small.yaml"], methods=["kdrrt"], seeds=6)
     path = _write(folder, "kill", body)
@@ -139,24 +132,27 @@ def test_killed_worker_job_is_retried_and_no_row_is_lost(folder):
     def on_row(row):
         seen.append(sw.read_table(out))  # the table after each row: it only ever grows
         pid = int(row["worker"].rsplit(":", 1)[1])
-        others = [p for p in workers if p != pid]
-        if not killed and others and _busy(others[-1]):
-            os.kill(others[-1], signal.SIGKILL)  # the other worker is mid-job
-            killed.append(others[-1])
+        if not killed and len(seen) == 2:
+            # the worker that sent this row gets its next job as soon as on_row returns and is
+            # killed 0.1 s into it (a KDRRT job here takes 0.3-0.5 s; killing a worker seen busy
+            # raced the end of its job)
+            threading.Timer(0.1, os.kill, (pid, signal.SIGKILL)).start()
+            killed.append(pid)
 
     report = sw.run_sweep(path, out, workers=2, progress=False, on_row=on_row, on_worker=workers.append)
-    assert killed, "no worker was caught mid-job"
+    assert killed
     rows = sw.read_table(out)
     assert len(rows) == 6 and len({r["key"] for r in rows}) == 6 and all(r["success"] for r in rows)
     assert [r["attempts"] for r in rows].count(2) == 1  # the killed job ran again, once
     assert report.ran == 6
     for a, b in zip(seen, seen[1:]):  # no finished row was ever lost or changed
-        assert {r["key"]: r for r in b if r["key"] in {x["key"] for x in a}} == {r["key"]: r for r in a}
+        keys = {x["key"] for x in a}
+        assert sorted(_nan_safe([r for r in b if r["key"] in keys]), key=lambda r: r["key"]) == \
+            sorted(_nan_safe(a), key=lambda r: r["key"])
     assert len(workers) == 3  # the killed worker was replaced
 
 
 @pytest.mark.slow
-@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="needs /proc")
 def test_killed_worker_without_retries_is_recorded(folder):
     path = _write(folder, "noretry", dict(name="noretry", problems=["small.yaml"], methods=["kdrrt"], seeds=6,
                                           retries=0))
@@ -166,13 +162,12 @@ def test_killed_worker_without_retries_is_recorded(folder):
 
     def on_row(row):
         pid = int(row["worker"].rsplit(":", 1)[1]) if row["worker"] else -1
-        others = [p for p in workers if p != pid]
-        if not killed and others and _busy(others[-1]):
-            os.kill(others[-1], signal.SIGKILL)
-            killed.append(others[-1])
+        if not killed and pid > 0:  # killed 0.1 s into its next job (as above)
+            threading.Timer(0.1, os.kill, (pid, signal.SIGKILL)).start()
+            killed.append(pid)
 
     report = sw.run_sweep(path, out, workers=2, progress=False, on_row=on_row, on_worker=workers.append)
-    assert killed, "no worker was caught mid-job"
+    assert killed
     rows = sw.read_table(out)
     assert len(rows) == 6 and report.ran == 6
     lost = [r for r in rows if r["status"] == "error"]
@@ -225,8 +220,8 @@ def test_killed_sweep_keeps_its_rows_and_rerun_skips_them(folder):
     assert 3 <= len(kept) < 30 and all(r["success"] for r in kept)
     rerun = sw.run_sweep(path, out, workers=1, progress=False)
     assert rerun.skipped == len(kept) and rerun.ran == 30 - len(kept)
-    final = {r["key"]: r for r in sw.read_table(out)}
-    assert len(final) == 30 and all(final[r["key"]] == r for r in kept)
+    final = {r["key"]: r for r in _nan_safe(sw.read_table(out))}
+    assert len(final) == 30 and all(final[r["key"]] == r for r in _nan_safe(kept))
 
 
 # ------------------------------------------------------------------------------- bad input
@@ -291,3 +286,19 @@ def test_example_sweep_file_is_valid():
     assert len(jobs) == len(s.problems) * len(s.grid()) * len(s.methods) * len(s.seeds)
     cones = {j.problem["system_params"]["motion_cone_deg"] for j in jobs}
     assert cones == set(dict(s.parameters)["system_params.motion_cone_deg"])
+
+
+def test_cli_runs_a_sweep_into_csv(folder, capsys, tmp_path):
+    path = _write(folder, "cli", dict(name="cli", problems=["small.yaml"], methods=["kdrrt"], seeds=[3]))
+    out = tmp_path / "cli.csv"
+    parser = argparse.ArgumentParser(prog="chddp")
+    sw.add_parser(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["sweep", str(path), "--out", str(out), "--workers", "1", "--no-progress"])
+    assert args.func(args) == 0
+    printed = capsys.readouterr().out
+    assert "1 jobs, 1 run (0 failed), 0 skipped" in printed and "kdrrt" in printed
+    rows = sw.read_table(out)
+    assert len(rows) == 1 and rows[0]["success"] and rows[0]["seed"] == 3
+    assert out.read_text().splitlines()[0].startswith('"key","sweep","problem"')
+    code, err = _cli([str(path), "--out", str(out), "--csv"], capsys)  # the re-run skips the job
+    assert code == 0 and err == "" and _nan_safe(sw.read_table(out)) == _nan_safe(rows)
