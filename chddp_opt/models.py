@@ -68,7 +68,7 @@ def _ccall(typingctx, fp, arg, res, iw, w, mem):
     sig = types.int32(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64)
 
     def codegen(context, builder, signature, args):
-        i64, i32 = ir.IntType(64), ir.IntType(32)
+        i32 = ir.IntType(32)
         ptr = ir.IntType(8).as_pointer()
         fnty = ir.FunctionType(i32, [ptr, ptr, ptr, ptr, i32])
         f = builder.inttoptr(args[0], fnty.as_pointer())

@@ -12,8 +12,8 @@ import pytest
 
 from chddp_opt import compiled, models
 from chddp_opt.ddp import DDPOptions, solve_ddp
-from chddp_opt.models import OCP, CallTerm, build_model, build_models
-from chddp_opt.objective import ObjectiveWeights, control_cost, goal_cost
+from chddp_opt.models import OCP, CallTerm, build_models
+from chddp_opt.objective import ObjectiveWeights, control_cost
 from chddp_opt.regions import RegionSet
 from chddp_opt.stage2 import _region_terms, stage2_model
 from chddp_opt.systems import available_systems, make_system
