@@ -530,16 +530,22 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         slack = segment_slack(rows[:, :2 * F].reshape(T, F, 2), rows[:, 2 * F:], xs)
         want = clearance + 2 * sagitta(xs) + 1e-9
         room = slack - np.minimum(1e-3, 0.5 * slack)
-        margin = np.clip(np.minimum(want, room), 0.0, None)
+        # a segment that keeps the clearance but not the comfortable 1 mm more keeps the full
+        # clearance as its margin (it stays strictly inside); with `room` alone it lost up to
+        # 1 mm of it per run, so the runs crept towards the walls and lost the clearance after
+        # 1-3 runs. A segment short of the clearance gets the 1 mm, which the barrier pushes out of.
+        tight = slack - np.minimum(1e-7, 0.5 * slack)
+        keeps = np.maximum(room, np.minimum(clearance, tight))
+        margin = np.clip(np.minimum(want, np.where(slack >= clearance, keeps, room)), 0.0, None)
         shrunk = replace(full, b=tuple(bt - mt * np.linalg.norm(At, axis=1) for At, bt, mt in zip(A, b, margin)))
-        return full, shrunk, free, bool(np.all(margin >= clearance))
+        return full, shrunk, free, bool(np.all(margin >= clearance * (1 - 1e-9)))
 
     seg = np.arange(T)
     mu = options.barrier_init
     start_us = us
     best, best_j, runs, iterations, best_clear = None, np.inf, [], 0, False
     j_prev = np.inf
-    timed_out = False
+    timed_out, done = False, False
     for k in range(options.max_outer):
         if k > 0 and deadline is not None and time.perf_counter() > deadline:
             timed_out = True
@@ -556,7 +562,7 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         j = objective(res)
         # the best run among those that keep the full clearance (any run until one does)
         if (clear and not best_clear) or (clear == best_clear and j < best_j):
-            best, best_j, best_regions, best_clear = res, j, regions, clear
+            best, best_j, best_regions, best_clear, best_mu = res, j, regions, clear, mu
         done = mu <= options.barrier_min * (1 + 1e-12) and j_prev - j <= options.tol_outer * abs(j_prev)
         j_prev = j
         if done:
@@ -564,8 +570,13 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         mu = max(mu * options.barrier_factor, options.barrier_min)
     status = StageStatus.TIME_LIMIT if timed_out else StageStatus.from_ddp(best.status)
     reason = f"time limit reached after {len(runs)} barrier runs" if timed_out else best.reason
+    if not timed_out and not done and status is StageStatus.CONVERGED:  # the runs ran out, not the progress
+        status = StageStatus.MAX_ITERATIONS
+        reason = (f"{options.max_outer} barrier runs (max_outer) ended with the objective still falling "
+                  f"(mu {mu:.0e})")
     record = StageRecord(status, iterations, time.perf_counter() - t0, reason,
                          dict(restoration_iterations=restoration_iters, start=note or "stage-1 trajectory",
-                              runs=len(runs), run_status=runs, barrier=mu, regions=len(feas.regions),
+                              runs=len(runs), run_status=runs, barrier=mu, best_barrier=best_mu,
+                              clearance_kept=best_clear, regions=len(feas.regions),
                               gains=best.K is not None))
     return Stage2Result(best, tuple(iterates), feas.regions, record, note, best_regions, start_us)

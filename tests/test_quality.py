@@ -136,3 +136,18 @@ def test_time_limit_returns_the_best_valid_plan_so_far_and_says_where_it_stopped
         assert result.status is SolveStatus.TIME_LIMIT and "before a valid trajectory" in result.reason
     with pytest.raises(ValueError, match="time_limit"):
         SolveOptions(time_limit=-1.0)
+
+
+def test_stage2_returns_a_run_at_the_last_barrier_weight_that_keeps_the_clearance(box_result):
+    """The returned stage-2 run is one at the final barrier weight and keeps the clearance: runs
+    must not creep towards the walls until only an early, high-mu run keeps it (they lost up to
+    1 mm of clearance per run, and the early run was returned, a few tenths of a per cent above
+    the last weight's optimum)."""
+    from chddp_opt.stage2 import Stage2Options
+
+    problem, result = box_result
+    best = next(c for c in result.candidates if np.array_equal(c.us, result.us))
+    details = best.stage2.record.details
+    assert details["clearance_kept"]
+    assert details["best_barrier"] == pytest.approx(Stage2Options().barrier_min)
+    assert result.min_clearance >= SolveOptions().stage2.clearance_for(problem.make_system()) - 1e-6
