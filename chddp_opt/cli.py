@@ -44,6 +44,7 @@ from pathlib import Path
 from typing import Iterator
 
 from . import METHODS
+from . import files
 
 EXIT_SOLVED, EXIT_NO_SOLUTION, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 EXIT_SIGINT, EXIT_SIGTERM = 130, 143
@@ -344,17 +345,7 @@ def _new_file_mode() -> int:
 
 def write_json_atomic(path: Path, data: dict) -> None:
     """Write JSON so that a reader sees the old file or the whole new one, never half of it."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".result.", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(data, f, indent=1, allow_nan=False)
-        os.chmod(tmp, _new_file_mode())  # mkstemp creates 0600; results are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    files.write_json_atomic(path, data, _new_file_mode())
 
 
 def _check_out(out: Path, args) -> str | None:

@@ -32,12 +32,10 @@ from __future__ import annotations
 import argparse
 import importlib
 import importlib.util
-import json
 import math
 import os
 import subprocess
 import sys
-import tempfile
 import time
 import warnings
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -46,6 +44,8 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
+
+from .files import jsonable, write_json_atomic
 
 __all__ = ["compare", "format_table", "add_parser", "run", "SEEDED_METHODS", "METHOD_MODULES"]
 
@@ -219,33 +219,9 @@ def _commit() -> str | None:
         return None
 
 
-def _jsonable(v):
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        return float(v) if math.isfinite(v) else None
-    return v
-
-
 def _write_json(path: Path, data: dict) -> None:
     """Atomic JSON write (a reader sees the old file or the whole new one)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=".json")
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(_jsonable(data), f, indent=1, allow_nan=False)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_json_atomic(path, jsonable(data))
 
 
 def _figures(out: Path, problems: dict, runs: list[dict], rows: list[dict], methods: list[str]) -> list[str]:

@@ -17,6 +17,7 @@ import numpy as np
 
 from .ddp import Status as DDPStatus
 from .evaluation import mode_switches, shortest_segment
+from .files import jsonable
 
 __all__ = ["SolveStatus", "StageStatus", "StageRecord", "Result"]
 
@@ -68,7 +69,7 @@ class StageRecord:
     def to_json(self) -> dict:
         out = dict(status=self.status.value, iterations=int(self.iterations),
                    seconds=round(float(self.seconds), 6), reason=self.reason)
-        out.update({k: _jsonable(v) for k, v in self.details.items()})
+        out.update({k: jsonable(v) for k, v in self.details.items()})
         return out
 
 
@@ -142,7 +143,7 @@ class Result:
                                   coverage=round(self.regions.coverage, 4))
         if self.candidates:
             out["candidates"] = [c.to_json() for c in self.candidates]
-        out.update({k: _jsonable(v) for k, v in self.extra.items()})
+        out.update({k: jsonable(v) for k, v in self.extra.items()})
         return out
 
     def __str__(self) -> str:
@@ -166,17 +167,3 @@ def _num(v) -> float | None:
     return v if math.isfinite(v) else None
 
 
-def _jsonable(v):
-    if isinstance(v, enum.Enum):
-        return v.value
-    if isinstance(v, dict):
-        return {str(k): _jsonable(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_jsonable(x) for x in v]
-    if isinstance(v, np.ndarray):
-        return _jsonable(v.tolist())
-    if isinstance(v, (np.integer,)):
-        return int(v)
-    if isinstance(v, (float, np.floating)):
-        return _num(v)
-    return v

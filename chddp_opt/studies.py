@@ -50,6 +50,7 @@ from typing import Any, Sequence
 import numpy as np
 
 from . import sweep as sw
+from .files import jsonable, write_json_atomic, write_text_atomic
 
 __all__ = ["ReproduceConfig", "ReproduceReport", "FULL", "FAST", "PARTS", "reproduce", "add_parser", "run"]
 
@@ -565,43 +566,14 @@ def reproduce(config: ReproduceConfig = FULL, out: str | os.PathLike | None = No
     fig_rel = os.path.relpath(fig_dir, out)
     text = _markdown(cfg, report, version, started, load_start, _machine(), fig_rel)
     md = out / "results.md"
-    _atomic_text(md, text)
+    write_text_atomic(md, text)
     report.markdown = str(md)
     doc = dict(config=asdict(cfg), version=version, started=started, seconds=report.seconds, runs=report.runs,
                comparison=report.comparison, refinement=report.refinement, homotopy=report.homotopy,
                homotopy_run=report.homotopy_run,
                scaling=report.scaling, checks=report.checks, figures=[os.path.relpath(f, out) for f in report.figures])
-    _atomic_text(data / "reproduce.json", json.dumps(_clean(doc), indent=1, allow_nan=False))
+    write_json_atomic(data / "reproduce.json", jsonable(doc))
     return report
-
-
-def _clean(v: Any) -> Any:
-    if isinstance(v, dict):
-        return {str(k): _clean(x) for k, x in v.items()}
-    if isinstance(v, (list, tuple)):
-        return [_clean(x) for x in v]
-    if isinstance(v, (float, np.floating)):
-        return float(v) if math.isfinite(v) else None
-    if isinstance(v, np.integer):
-        return int(v)
-    if isinstance(v, np.bool_):
-        return bool(v)
-    return v
-
-
-def _atomic_text(path: Path, text: str) -> None:
-    import tempfile
-
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
 
 
 # --------------------------------------------------------------------------------------------

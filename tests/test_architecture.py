@@ -11,7 +11,7 @@ PKG = Path(__file__).resolve().parents[1] / "chddp_opt"
 
 # lower rank = lower layer; a module may import only from strictly lower ranks
 RANK = {
-    "compiled": 0, "costs": 0, "paths": 0, "environment": 0,
+    "compiled": 0, "costs": 0, "paths": 0, "environment": 0, "files": 0,
     "systems": 1,
     "models": 2,
     "ddp": 3, "objective": 3, "problem": 3,
