@@ -239,29 +239,22 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None) -> lis
     problems = [load_problem(p) for p in (paths or shipped_problems())]
     first, cold, warm = {}, {p.name: [] for p in problems}, {p.name: [] for p in problems}
     costs = {p.name: [] for p in problems}
+
+    def timed(problem, cache: str):
+        t = time.perf_counter()
+        r = solve(problem, replace(base, cache_dir=cache))
+        costs[problem.name].append(r.cost)
+        return time.perf_counter() - t, r
+
     with tempfile.TemporaryDirectory() as root:
-        for i, problem in enumerate(problems):
-            t = time.perf_counter()
-            r = solve(problem, replace(base, cache_dir=os.path.join(root, f"first{i}")))
-            first[problem.name] = time.perf_counter() - t
-            costs[problem.name].append(r.cost)
+        for i, problem in enumerate(problems):  # also fills the IRIS cache of the warm runs
+            first[problem.name] = timed(problem, os.path.join(root, f"first{i}"))[0]
         for k in range(cold_runs):
             for i, problem in enumerate(problems):
-                opts = replace(base, cache_dir=os.path.join(root, f"cold{k}-{i}"))
-                t = time.perf_counter()
-                r = solve(problem, opts)
-                cold[problem.name].append((time.perf_counter() - t, r))
-                costs[problem.name].append(r.cost)
-        warm_opts = replace(base, cache_dir=os.path.join(root, "cold0-0"))
-        for i, problem in enumerate(problems):
-            solve(problem, replace(warm_opts, cache_dir=os.path.join(root, f"first{i}")))  # fill
+                cold[problem.name].append(timed(problem, os.path.join(root, f"cold{k}-{i}")))
         for _ in range(runs):
             for i, problem in enumerate(problems):
-                opts = replace(base, cache_dir=os.path.join(root, f"first{i}"))
-                t = time.perf_counter()
-                r = solve(problem, opts)
-                warm[problem.name].append((time.perf_counter() - t, r))
-                costs[problem.name].append(r.cost)
+                warm[problem.name].append(timed(problem, os.path.join(root, f"first{i}")))
     rows = []
     for problem in problems:
         name = problem.name

@@ -79,15 +79,21 @@ class _BadOutput(Exception):
     """--out cannot be written (exit 2)."""
 
 
-def _seed(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    lo, hi = SEED_RANGE
-    if not lo <= v <= hi:
-        raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
-    return v
+def _int_in(bounds: tuple[int, int]):
+    """argparse type: an integer within ``bounds`` (inclusive)."""
+    def parse(text: str) -> int:
+        try:
+            v = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        lo, hi = bounds
+        if not lo <= v <= hi:
+            raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
+        return v
+    return parse
+
+
+_seed = _int_in(SEED_RANGE)
 
 
 def _time_limit(text: str) -> float:
@@ -139,15 +145,7 @@ def _parser() -> argparse.ArgumentParser:
 ROLLOUT_RANGE = (1, 10_000)  # states and draws of every rollout are kept: ~1 GB at the top
 
 
-def _rollouts(text: str) -> int:
-    try:
-        v = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
-    lo, hi = ROLLOUT_RANGE
-    if not lo <= v <= hi:
-        raise argparse.ArgumentTypeError(f"must be in [{lo}, {hi}], got {v}")
-    return v
+_rollouts = _int_in(ROLLOUT_RANGE)
 
 
 def _barrier_mu(text: str) -> float:

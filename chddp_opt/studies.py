@@ -297,6 +297,17 @@ def _scaling(cfg: ReproduceConfig) -> dict:
 # figures and the write-up
 # --------------------------------------------------------------------------------------------
 
+def _panels(labelled_rows) -> list[dict]:
+    """plot_comparison panels, one per (label, run row or None)."""
+    panels = []
+    for label, r in labelled_rows:
+        xs, modes = _trajectory(r) if r else (None, None)
+        title = (f"{label}, seed {r['seed']}\ncost {r['cost']:.1f}, {r['mode_switches']} switches"
+                 if r and r["success"] else f"{label}: no solution")
+        panels.append(dict(title=title, xs=xs, modes=modes))
+    return panels
+
+
 def _figures(cfg: ReproduceConfig, fig_dir: Path, rows: list[dict], comparison: list[dict],
              refinement: list[dict]) -> list[str]:
     from .plotting import plot_comparison, plot_cost_bars
@@ -311,14 +322,9 @@ def _figures(cfg: ReproduceConfig, fig_dir: Path, rows: list[dict], comparison: 
                                       title="CHDDP against KDRRT"))
         for name in names:
             _path, problem = _problem(cfg, name)
-            panels = []
             ch = next((r for r in rows if r["problem"] == name and r["method"] == "chddp"), None)
             kd = _median_run([r for r in rows if r["problem"] == name and r["method"] == "kdrrt"])
-            for label, r in (("CHDDP", ch), ("KDRRT (median-cost run)", kd)):
-                xs, modes = _trajectory(r) if r else (None, None)
-                title = (f"{label}, seed {r['seed']}\ncost {r['cost']:.1f}, {r['mode_switches']} switches"
-                         if r and r["success"] else f"{label}: no solution")
-                panels.append(dict(title=title, xs=xs, modes=modes))
+            panels = _panels((("CHDDP", ch), ("KDRRT (median-cost run)", kd)))
             written.append(plot_comparison(fig_dir / f"{name}_trajectories.png", problem.workspace,
                                            list(problem.obstacles), panels, problem.make_system(),
                                            start=problem.start, goal=problem.goal, title=name, panel_size=4.0))
@@ -336,12 +342,7 @@ def _figures(cfg: ReproduceConfig, fig_dir: Path, rows: list[dict], comparison: 
                 continue
             kd = next((r for r in rows if r["problem"] == name and r["method"] == "kdrrt" and r["seed"] == rf["seed"]),
                       None)
-            panels = []
-            for label, r in (("KDRRT", kd), ("KDRRT + CHDDP", rf)):
-                xs, modes = _trajectory(r) if r else (None, None)
-                title = (f"{label}, seed {r['seed']}\ncost {r['cost']:.1f}, {r['mode_switches']} switches"
-                         if r and r["success"] else f"{label}: no solution")
-                panels.append(dict(title=title, xs=xs, modes=modes))
+            panels = _panels((("KDRRT", kd), ("KDRRT + CHDDP", rf)))
             written.append(plot_comparison(fig_dir / f"{name}_refinement.png", problem.workspace,
                                            list(problem.obstacles), panels, problem.make_system(),
                                            start=problem.start, goal=problem.goal,
