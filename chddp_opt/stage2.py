@@ -105,10 +105,6 @@ class Stage2Options:
             raise ValueError(f"clearance: must be >= 0 metres, got {self.clearance}")
         if not 0 <= self.clearance_fraction < 1:
             raise ValueError(f"clearance_fraction: must be in [0, 1), got {self.clearance_fraction}")
-
-    def clearance_for(self, system: HybridSystem) -> float:
-        """The clearance (m) stage 2 keeps for this system (see ``clearance``)."""
-        return self.clearance_fraction * system.circumradius if self.clearance is None else float(self.clearance)
         if self.max_outer < 1 or self.pieces_per_segment < 0 or self.tol_outer < 0:
             raise ValueError("max_outer >= 1, pieces_per_segment >= 0 and tol_outer >= 0 needed")
         if not all(w > 0 for w in self.restoration_weights):
@@ -117,6 +113,10 @@ class Stage2Options:
             raise ValueError("restoration_margin >= 0 and restoration_max_iter >= 1 needed")
         if not self.face_buckets or sorted(self.face_buckets) != list(self.face_buckets) or self.face_buckets[0] < 3:
             raise ValueError("face_buckets: an increasing sequence of face counts >= 3")
+
+    def clearance_for(self, system: HybridSystem) -> float:
+        """The clearance (m) stage 2 keeps for this system (see ``clearance``)."""
+        return self.clearance_fraction * system.circumradius if self.clearance is None else float(self.clearance)
 
 
 #: region faces per call of the compiled region terms: a call whose faces are all padding is

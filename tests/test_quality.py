@@ -151,3 +151,14 @@ def test_stage2_returns_a_run_at_the_last_barrier_weight_that_keeps_the_clearanc
     assert details["clearance_kept"]
     assert details["best_barrier"] == pytest.approx(Stage2Options().barrier_min)
     assert result.min_clearance >= SolveOptions().stage2.clearance_for(problem.make_system()) - 1e-6
+
+
+@pytest.mark.parametrize("bad", [dict(max_outer=0), dict(restoration_weights=(-1.0,)), dict(face_buckets=()),
+                                 dict(restoration_max_iter=0), dict(tol_outer=-1.0)])
+def test_stage2_options_reject_bad_values(bad):
+    """Every Stage2Options field is checked on construction (a check placed after a method's
+    return once let max_outer=0 through to an AttributeError inside stage 2)."""
+    from chddp_opt.stage2 import Stage2Options
+
+    with pytest.raises(ValueError):
+        Stage2Options(**bad)
