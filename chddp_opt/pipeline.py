@@ -172,7 +172,7 @@ class Context:
     def switch_cost(self) -> np.ndarray:
         """(N_a, N_a) cost of each mode switch: the problem's ``mode_switch_cost``, else the
         system's default (:func:`chddp_opt.evaluation.switch_matrix`)."""
-        return switch_matrix(self.system, getattr(self.problem, "mode_switch_cost", None))
+        return switch_matrix(self.system, self.problem.mode_switch_cost)
 
     def score(self, us: np.ndarray, modes: np.ndarray) -> Score:
         p = self.problem
@@ -261,10 +261,12 @@ def choose_horizon(system: HybridSystem, path_length: float, x0: np.ndarray, opt
     return int(np.clip(steps, options.min_steps, options.max_steps))
 
 
-def search_horizon(ctx: Context, seed_path: SeedPath) -> tuple[int, dict]:
+def search_horizon(ctx: Context, seed_path: SeedPath) -> tuple[int, dict, Stage1Result | None]:
     """The horizon for a seed path when the problem gives none (see :class:`HorizonOptions`).
 
-    Returns (T, {T: score}) with the score of every horizon tried.
+    Returns (T, {T: score}, stage 1 at T) with the score of every horizon tried; the stage-1
+    result is the portfolio's plain run from uniform modes at T, which need not run again
+    (None when only one horizon was tried).
     """
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
@@ -272,16 +274,17 @@ def search_horizon(ctx: Context, seed_path: SeedPath) -> tuple[int, dict]:
     T0 = choose_horizon(system, seed_path.length, x0, h, opts.seed)
     Ts = sorted({int(np.clip(round(f * T0), h.min_steps, h.max_steps)) for f in h.factors})
     if len(Ts) == 1:
-        return Ts[0], {}
-    scores = {}
+        return Ts[0], {}, None
+    scores, runs = {}, {}
     for T in Ts:
         if scores and ctx.expired():
             break
         ref = reference_states(system, seed_path.points, x0, goal, T)
-        s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=0.0))
-        j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
+        runs[T] = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=0.0))
+        j, _ = evaluate(system, x0, goal, tol, runs[T].us, runs[T].modes, opts.weights)
         scores[T] = j + h.step_cost * T
-    return min(scores, key=scores.get), scores
+    best = min(scores, key=scores.get)
+    return best, scores, runs[best]
 
 
 def portfolio_starts(ctx: Context, p_init: np.ndarray | None = None) -> list[tuple[float, object]]:
@@ -315,14 +318,15 @@ class Stage1Entry:
 
 def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
                      ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
-                     starts: list | None = None, work: dict | None = None
+                     starts: list | None = None, work: dict | None = None, known: dict | None = None
                      ) -> tuple[np.ndarray, list[Stage1Entry]]:
     """Stage 1 from several starts on one seed path with T steps; returns (ref, entries), one
     entry per distinct mode sequence, lowest objective first.
 
     starts: (switching weight, start) pairs (default :func:`portfolio_starts`). p_init: (N_a,) or
     (T, N_a); ref: (T+1, n) (default: the seed path resampled); us_init: (T, m). work: stage-1
-    seconds are added to its "stage1" entry.
+    seconds are added to its "stage1" entry. known: {start: Stage1Result} already solved with
+    these arguments (the horizon search's plain run), used instead of solving again.
     """
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
@@ -336,10 +340,12 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
             break
         p0 = p_init if start == "given" else None if start == "uniform" else \
             np.tile(np.eye(system.n_modes)[start], (T, 1))
-        s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
-                          p_init=p0, deadline=ctx.deadline)
-        if work is not None:
-            work["stage1"] = work.get("stage1", 0.0) + s1.seconds
+        s1 = (known or {}).get((w, start))
+        if s1 is None:
+            s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
+                              p_init=p0, deadline=ctx.deadline)
+            if work is not None:
+                work["stage1"] = work.get("stage1", 0.0) + s1.seconds
         if any(np.array_equal(s1.modes, e.result.modes) for e in entries):
             continue  # the same mode sequence: stage 2 would repeat itself
         j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
@@ -362,8 +368,9 @@ def pareto_pick(entries: list[Stage1Entry], k: int) -> list[Stage1Entry]:
 
 def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
                 ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
-                starts: list | None = None, work: dict | None = None) -> tuple[list[Candidate], tuple]:
-    """Stage 1 (:func:`stage1_portfolio`) then stage 2 on up to ``options.stage2_runs`` of its
+                starts: list | None = None, work: dict | None = None, known: dict | None = None
+                ) -> tuple[list[Candidate], tuple]:
+    """Stage 1 (:func:`stage1_portfolio`; ``known`` goes to it) then stage 2 on up to ``options.stage2_runs`` of its
     mode sequences (:func:`pareto_pick`), and on as many more (lowest stage-1 objective first)
     while fewer than that succeeded; returns every stage-2 plan and the start that gave the
     lowest stage-1 objective.
@@ -371,7 +378,7 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
     Pure in ``ctx``: the result depends only on its arguments. work: seconds spent in stage 1
     and stage 2 are added to its "stage1" and "stage2" entries.
     """
-    ref, entries = stage1_portfolio(ctx, seed_path, T, p_init, ref, us_init, starts, work)
+    ref, entries = stage1_portfolio(ctx, seed_path, T, p_init, ref, us_init, starts, work, known)
     k = ctx.options.stage2_runs
     picked = pareto_pick(entries, k)
     # the stage-1 objective ignores collisions: when a picked sequence fails in stage 2, the
@@ -608,10 +615,10 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
             stopped.append(where)
         return bool(stopped)
 
-    horizon_scores = {}
+    horizon_scores, plain = {}, None
     if problem.horizon is None:
         t = time.perf_counter()
-        T_best, horizon_scores = search_horizon(ctx, seeds[0])
+        T_best, horizon_scores, plain = search_horizon(ctx, seeds[0])
         timings["horizon"] = time.perf_counter() - t
 
     def horizon(sp: SeedPath) -> int:
@@ -623,7 +630,9 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     t = time.perf_counter()
     # the whole portfolio on the shortest seed; on the others plain HDDP and the start that gave
     # the shortest seed its lowest stage-1 objective
-    candidates, won = solve_plans(ctx, seeds[0], horizon(seeds[0]), work=timings)
+    # the horizon search's plain stage-1 run at the chosen T is the portfolio's first run
+    known = {(0.0, "uniform"): plain} if plain is not None and horizon(seeds[0]) == T_best else None
+    candidates, won = solve_plans(ctx, seeds[0], horizon(seeds[0]), work=timings, known=known)
     others = [(0.0, "uniform")] + ([won] if won != (0.0, "uniform") else [])
     for k, sp in enumerate(seeds[1:], start=2):
         if expired(f"the stages of homotopy seed {k} of {len(seeds)}"):

@@ -490,13 +490,14 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
 
     all_pieces = len(obstacle_pieces(feas.env)) <= options.pieces_per_segment
 
-    def regions_around(xs: np.ndarray) -> tuple[RegionSet, RegionSet, np.ndarray, bool]:
+    def regions_around(xs: np.ndarray) -> tuple[np.ndarray, int, RegionSet, np.ndarray, bool]:
         """Each segment's region for the next DDP run (see ``Stage2Options.regions``): grown
         around it (a free set when every obstacle piece bounds it) or an IRIS region; where the
         segment's straight hull touches a piece (a rotating sweep can clear what the straight
-        hull does not) an IRIS region holding it, else the workspace box. Returns the regions,
-        the same shrunk by the clearance and a sagitta margin (what the barrier uses), the free
-        mask (T,) and whether the full clearance could be applied everywhere."""
+        hull does not) an IRIS region holding it, else the workspace box. Returns the regions'
+        rows (T, 3 F; ``RegionSet.padded``) and F, the regions shrunk by the clearance and a
+        sagitta margin (what the barrier uses), the free mask (T,) and whether the full clearance
+        could be applied everywhere."""
         nonlocal feas
         walls_A, walls_b = workspace_halfspaces(feas.env)
         if options.regions == "iris":
@@ -538,7 +539,7 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         keeps = np.maximum(room, np.minimum(clearance, tight))
         margin = np.clip(np.minimum(want, np.where(slack >= clearance, keeps, room)), 0.0, None)
         shrunk = replace(full, b=tuple(bt - mt * np.linalg.norm(At, axis=1) for At, bt, mt in zip(A, b, margin)))
-        return full, shrunk, free, bool(np.all(margin >= clearance * (1 - 1e-9)))
+        return rows, F, shrunk, free, bool(np.all(margin >= clearance * (1 - 1e-9)))
 
     seg = np.arange(T)
     mu = options.barrier_init
@@ -550,10 +551,8 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         if k > 0 and deadline is not None and time.perf_counter() > deadline:
             timed_out = True
             break
-        full, regions, free, clear = regions_around(xs)
+        rows, F, regions, free, clear = regions_around(xs)
         ocp = ocp_for(regions, seg, 0.0, mu)
-        F = faces_for(full, seg)
-        rows = full.padded(seg, F)
         state.update(A=rows[:, :2 * F].reshape(T, F, 2), b=rows[:, 2 * F:], free=free)
         res = solve_ddp(ocp, us, options.ddp, accept=accept)
         iterations += res.iterations
