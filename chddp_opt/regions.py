@@ -557,11 +557,10 @@ def separating_region(env: Environment, shape: Polygon, margin: float = _MARGIN
     footprint can lie in the free space yet in no single region at a narrow spot; this region
     holds it by construction. Returns (A (f, 2), b (f,)).
     """
-    (x0, y0), (x1, y1) = env.workspace
     if not env.workspace_box.covers(shape):
         return None
-    A = [np.array([1.0, 0.0]), np.array([-1.0, 0.0]), np.array([0.0, 1.0]), np.array([0.0, -1.0])]
-    b = [x1, -x0, y1, -y0]
+    Aw, bw = workspace_halfspaces(env)
+    A, b = list(Aw), list(bw)
     for piece in obstacle_pieces(env):
         if shape.intersects(piece):
             return None

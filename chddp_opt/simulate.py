@@ -817,7 +817,9 @@ def _main(argv: Sequence[str] | None = None) -> int:
                       f"({d['b_only']} rollouts only {other}, {d['a_only']} only closed loop)")
         print()
     if args.json:
-        Path(args.json).write_text(json.dumps([r.to_json() for r in reports], indent=1, allow_nan=False))
+        from .files import write_json_atomic
+
+        write_json_atomic(args.json, [r.to_json() for r in reports])
     return 0
 
 

@@ -166,6 +166,20 @@ def fill_idle_modes(system: HybridSystem, xs: np.ndarray, us: np.ndarray, modes:
     return modes
 
 
+def _tracking_params(system: HybridSystem, ref: np.ndarray, options: Stage1Options) -> np.ndarray:
+    """Knot parameters (T, 2n + 2) of the relaxed model: the reference state (the running cost
+    at knot t acts on x_t), the tracking weights per state entry, the sparsity weight C_ST and
+    the switching weight (both 0 here; the caller sets them)."""
+    n = system.n
+    q = np.full(n, options.angle_weight)
+    ix, iy, _ = system.pose
+    q[[ix, iy]] = options.position_weight
+    params = np.zeros((len(ref) - 1, 2 * n + 2))
+    params[:, :n] = ref[:-1]
+    params[:, n:2 * n] = q
+    return params
+
+
 def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray, ref: np.ndarray,
                  options: Stage1Options = Stage1Options(), us_init: np.ndarray | None = None,
                  p_init: np.ndarray | None = None, deadline: float | None = None) -> Stage1Result:
@@ -179,12 +193,7 @@ def solve_stage1(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     n, m, na = system.n, system.m, system.n_modes
     T = len(ref) - 1
     model = relaxed_model(system, options)
-    q = np.full(n, options.angle_weight)
-    ix, iy, _ = system.pose
-    q[[ix, iy]] = options.position_weight
-    params = np.zeros((T, 2 * n + 2))
-    params[:, :n] = ref[:-1]  # the running cost at knot t acts on x_t
-    params[:, n:2 * n] = q
+    params = _tracking_params(system, ref, options)
     params[1:, 2 * n + 1] = options.switch_weight  # no previous mode at t = 0
     lo_u, hi_u = np.max(system.lower, axis=0), np.min(system.upper, axis=0)  # bounds all modes share
     lower = np.tile(np.concatenate([lo_u, np.zeros(na)]), (T, 1))
@@ -248,14 +257,8 @@ def track(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarra
     """
     n, m, na = system.n, system.m, system.n_modes
     modes = np.asarray(modes, int)
-    T = len(modes)
     model = relaxed_model(system, options)
-    q = np.full(n, options.angle_weight)
-    ix, iy, _ = system.pose
-    q[[ix, iy]] = options.position_weight
-    params = np.zeros((T, 2 * n + 2))
-    params[:, :n] = ref[:-1]
-    params[:, n:2 * n] = q
+    params = _tracking_params(system, ref, options)  # switching weight 0: p is fixed
     P = np.eye(na)[modes]
     lower = np.hstack([system.lower[modes], P])
     upper = np.hstack([system.upper[modes], P])

@@ -103,6 +103,8 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
+from .files import jsonable
+
 __all__ = ["Sweep", "Job", "SweepError", "SweepReport", "load_sweep", "parse_sweep", "run_job", "run_sweep",
            "read_table", "run_jobs", "warm_worker", "WarmWorker", "summarise", "format_summary", "add_parser", "run",
            "PROBLEM_FIELDS", "TABLE_COLUMNS"]
@@ -502,19 +504,7 @@ def _loaded_libraries() -> int:
 
 
 def _json(v: Any) -> str:
-    def clean(x):
-        if isinstance(x, dict):
-            return {str(k): clean(y) for k, y in x.items()}
-        if isinstance(x, (list, tuple, np.ndarray)):
-            return [clean(y) for y in x]
-        if isinstance(x, (np.floating, float)):
-            return float(x) if math.isfinite(x) else None
-        if isinstance(x, np.integer):
-            return int(x)
-        if isinstance(x, enum.Enum):
-            return x.value
-        return x
-    return json.dumps(clean(v), allow_nan=False, default=str)
+    return json.dumps(jsonable(v), allow_nan=False, default=str)
 
 
 def _empty_outcome() -> dict:

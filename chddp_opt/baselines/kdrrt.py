@@ -405,7 +405,7 @@ def _record(p: Plan, sc: Score | None) -> StageRecord:
 def _switch_cost(problem: Problem, system: HybridSystem) -> np.ndarray:
     """(N_a, N_a) cost of each mode switch (reported as ``cost_terms.switching``, not part of
     ``cost``): the problem's ``mode_switch_cost``, else the system's default -- the pipeline's rule."""
-    return switch_matrix(system, getattr(problem, "mode_switch_cost", None))
+    return switch_matrix(system, problem.mode_switch_cost)
 
 
 def _plan_result(problem: Problem, system: HybridSystem, env: Environment, p: Plan, weights,

@@ -823,7 +823,10 @@ def solve_miqp(model: MIQPModel, *, solver: str = "auto", time_limit: float = 30
 
 # --------------------------------------------------------------------------- the method
 def _regions_and_horizon(problem: Problem, system: HybridSystem, env: Environment, options, T: int | None):
-    """Regions and horizon exactly as the pipeline computes them (seed paths -> IRIS)."""
+    """Regions exactly as the pipeline computes them (seed paths -> IRIS); the horizon, when the
+    problem gives none, is the pipeline's speed-based T0 (:func:`choose_horizon`), not the result
+    of its horizon search (which needs stage-1 solves): set the problem's ``horizon`` to compare
+    at one T."""
     from ..pipeline import choose_horizon, free_space_regions, seed_paths
 
     seeds = seed_paths(problem, system, env, options)
@@ -932,7 +935,7 @@ def solve(problem: Problem, options=None, time_limit: float | None = None, *,
 
     # the switching term is reported beside the cost (SPEC 4); the MIQP minimises the cost alone
     sc = score(system, env, x0, goal, tol, sol.us, sol.modes, options.weights,
-               switch_cost=switch_matrix(system, getattr(problem, "mode_switch_cost", None)))
+               switch_cost=switch_matrix(system, problem.mode_switch_cost))
     details.update(plan_cost=sol.objective, scored_cost=sc.cost,
                    plan_resim_max_error=float(np.max(np.abs(sc.xs - sol.xs))),
                    region_sequence=sol.region_sequence.tolist())
