@@ -122,7 +122,7 @@ def test_dask_local_cluster_gives_the_same_table(local_run, folder):
 
 
 def test_killed_worker_job_is_retried_and_no_row_is_lost(folder):
-    body = dict(name="kill", problems=["small.yaml"], methods=["kdrrt"], seeds=6)
+    body = dict(name="kill", problems=["small.yaml"], methods=["chddp"], seeds=6)
     path = _write(folder, "kill", body)
     out = folder / "kill.parquet"
     workers: list[int] = []
@@ -134,8 +134,9 @@ def test_killed_worker_job_is_retried_and_no_row_is_lost(folder):
         pid = int(row["worker"].rsplit(":", 1)[1])
         if not killed and len(seen) == 2:
             # the worker that sent this row gets its next job as soon as on_row returns and is
-            # killed 0.1 s into it (a KDRRT job here takes 0.3-0.5 s; killing a worker seen busy
-            # raced the end of its job)
+            # killed 0.1 s into it (a CHDDP solve here takes 0.5-1 s, its stage 1 alone more than
+            # 0.1 s; a KDRRT job can end within 0.1 s, and killing a worker seen busy raced the
+            # end of its job)
             threading.Timer(0.1, os.kill, (pid, signal.SIGKILL)).start()
             killed.append(pid)
 
@@ -154,7 +155,7 @@ def test_killed_worker_job_is_retried_and_no_row_is_lost(folder):
 
 @pytest.mark.slow
 def test_killed_worker_without_retries_is_recorded(folder):
-    path = _write(folder, "noretry", dict(name="noretry", problems=["small.yaml"], methods=["kdrrt"], seeds=6,
+    path = _write(folder, "noretry", dict(name="noretry", problems=["small.yaml"], methods=["chddp"], seeds=6,
                                           retries=0))
     out = folder / "noretry.parquet"
     workers: list[int] = []
