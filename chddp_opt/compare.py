@@ -64,6 +64,10 @@ class _Job:
     time_limit: float | None
 
 
+def _one_thread() -> None:
+    os.environ["CHDDP_THREADS"] = "1"  # worker processes share the cores: no threads per solve
+
+
 def _run_job(job: _Job) -> dict:
     """One solve (in a worker process): a summary dict with the trajectory as arrays."""
     import chddp_opt
@@ -354,7 +358,7 @@ def _execute(jobs: list[_Job], workers: int, progress: bool | None, names: dict)
             import multiprocessing
 
             ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as ex:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_one_thread) as ex:
                 futures = {ex.submit(_run_job, j): j for j in jobs}
                 for f in as_completed(futures):
                     try:

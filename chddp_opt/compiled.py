@@ -46,6 +46,8 @@ from pathlib import Path
 import casadi as ca
 import numpy as np
 
+from .threads import on_caller
+
 __all__ = ["compile_function", "compile_functions", "library_of", "cache_dir", "writable_folder",
            "CompiledCodeWarning", "STALE_BUILD_SECONDS", "OPT_FLAGS"]
 
@@ -332,6 +334,16 @@ def compile_functions(fs: Sequence[ca.Function], name: str | None = None) -> lis
             _loaded[key] = gs
             return list(gs)
         _warn_once("damaged", f"chddp_opt: damaged compiled library {lib.name} in {home}; rebuilding it")
+    # the thread that runs a pool of solves builds (threads.on_caller): a signal reaches it, and
+    # it stops the compiler and removes the build folder
+    gs = on_caller(lambda: _build_anywhere(fs, home, lib_name, cc))
+    _loaded[key] = gs
+    return list(gs)
+
+
+def _build_anywhere(fs: list[ca.Function], home: Path, lib_name: str, cc: str) -> list[ca.Function]:
+    """The library built in ``home`` or, where it is not writable, in this process's temporary
+    folder; ``fs`` themselves (virtual machine) when neither works."""
     gs, compiler_failed = None, False
     for folder in (home, None):
         if folder is None:
@@ -354,8 +366,7 @@ def compile_functions(fs: Sequence[ca.Function], name: str | None = None) -> lis
             _warn_once("no folder", "chddp_opt: no writable folder for compiled code; "
                                     "using CasADi's virtual machine (slower)")
         gs = fs
-    _loaded[key] = gs
-    return list(gs)
+    return gs
 
 
 def writable_folder(name: str) -> Path | None:

@@ -38,7 +38,7 @@ from .models import OCP, OCPData, knot_diff, terminal_diff
 QP_OK, QP_NOT_PD, QP_MAX_ITER = 0, 1, 2  # return codes of the knot QP and the backward pass
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always")
 def _cholesky(A, L, nf):
     """In-place lower Cholesky of A[:nf, :nf] into L; False if not positive definite."""
     for i in range(nf):
@@ -55,7 +55,7 @@ def _cholesky(A, L, nf):
     return True
 
 
-@nb.njit(cache=True, inline="always")
+@nb.njit(cache=True, nogil=True, inline="always")
 def _chol_solve(L, b, nf):
     """Solve (L L^T) y = b for the first nf entries, in place on b."""
     for i in range(nf):
@@ -82,7 +82,7 @@ def _dims(n: int, m: int) -> tuple[tuple, tuple]:
     return (0,) * n, (0,) * m
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_iter):
     """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
 
@@ -243,7 +243,7 @@ def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_i
     return QP_OK
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, tmp, no_eq, nshape, mshape) -> bool:
     """The knot QP's answer when it is the unconstrained Newton step (most knots): no equality,
     no bound active at d = 0 and the Newton point inside the bounds. Same arithmetic as _qp_ws
@@ -276,7 +276,7 @@ def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, tmp, no_eq, nshape, ms
     return True
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, lower, upper, a,
               k, K, free, qp_iter, nshape, mshape):
     """Riccati sweep about (xs (T+1, n), ws (T, m)), fused with the derivatives.
@@ -674,7 +674,7 @@ def _steps(alphas: tuple[float, ...], limit: float) -> tuple[float, ...]:
     return out or (alphas[-1],)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _linear_rollout(D, k, K, nshape, mshape, dx):
     """First-order change of the states per unit step: dx[0] = 0, dw_t = k_t + K_t dx_t,
     dx_{t+1} = f_x dx_t + f_w dw_t (D: knot derivatives, module layout of chddp_opt.models; the

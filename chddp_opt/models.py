@@ -30,6 +30,7 @@ solve are an :class:`OCPData` made by :meth:`OCP.create_data`, owned by that sol
 from __future__ import annotations
 
 import ctypes
+import functools
 import threading
 import warnings
 from collections.abc import Callable
@@ -43,6 +44,23 @@ from numba import types
 from numba.extending import intrinsic
 
 from .compiled import compile_functions, library_of
+
+
+_BUILD_LOCK = threading.RLock()
+
+
+def model_cache(fn: Callable) -> Callable:
+    """``functools.lru_cache`` for model builders, under one lock: CasADi's symbolic layer is not
+    thread-safe, and the pipeline solves on several threads (each model is still built once)."""
+    cached = functools.lru_cache(maxsize=32)(fn)
+
+    @functools.wraps(fn)
+    def build(*args, **kwargs):
+        with _BUILD_LOCK:
+            return cached(*args, **kwargs)
+
+    build.cache_info, build.cache_clear = cached.cache_info, cached.cache_clear
+    return build
 
 
 def row_major(J: ca.SX) -> ca.SX:
@@ -78,12 +96,12 @@ def _ccall(typingctx, fp, arg, res, iw, w, mem):
     return sig, codegen
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def _addr(a) -> np.int64:
     return np.int64(a.ctypes.data)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t) -> int:
     """D[t] = diff(xs[t], ws[t], params[t]) through knot t's compiled library.
 
@@ -99,7 +117,7 @@ def knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t) -> int:
     return _ccall(ctx[c, 0], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[c, 1])
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT) -> int:
     """DT = terminal_diff(xs[-1], rT) through the first model's library (the terminal cost does
     not depend on which model a knot uses)."""
@@ -110,7 +128,7 @@ def terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT) -> int:
     return _ccall(ctx[0, 4], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[0, 5])
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def native_rollout(ctx, index, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower, upper, params, rT,
                    xs, ws, lbuf, DT) -> float:
     """Closed-loop rollout through the compiled step and terminal functions (ctx, index: see
@@ -161,7 +179,7 @@ def native_rollout(ctx, index, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower
     return total
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def native_derivatives(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT) -> None:
     """All knot derivatives D (T, S) and the terminal ones DT about (xs (T+1, n), ws (T, m))."""
     for t in range(ws.shape[0]):
@@ -169,7 +187,7 @@ def native_derivatives(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT)
     terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, nogil=True)
 def native_terms(fp, mem, iw, w, argv, resv, xs, ws, params, out):
     """out[t] = terms(xs[t], ws[t], params[t]) through the compiled library (fp: address, mem:
     its memory id); returns out (T, n_terms)."""

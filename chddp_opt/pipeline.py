@@ -16,11 +16,13 @@ larger switch cost never gives more switches. Every plan is solved from the same
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import dataclass, replace
 
 import numpy as np
 
+from . import threads
 from .environment import Environment
 from .evaluation import Score, mode_switches, score, switch_matrix, switching
 from .objective import ObjectiveWeights, evaluate
@@ -109,6 +111,12 @@ class SolveOptions:
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
+        workers: threads for the independent stage runs (the stage-1 portfolio, the stage-2 runs
+            of its mode sequences, the other seeds); None: ``$CHDDP_THREADS``, else
+            min(2, CPU count) (batch runs set 1 in their worker processes); 1: one after the
+            other. The result does not depend on it (each run is pure in its arguments and
+            results are taken in the sequential order; only a time limit can cut at a
+            different run).
         time_limit: seconds (None: none). No stage run starts after it (a DDP solve that runs
             on ends normally, about a second at most on the shipped problems); the best valid
             trajectory found so far is returned and ``stages["limit"]`` says where it stopped.
@@ -134,6 +142,7 @@ class SolveOptions:
     stage2: Stage2Options = Stage2Options()
     horizon: HorizonOptions = HorizonOptions()
     cache_dir: str | None = None
+    workers: int | None = None
     time_limit: float | None = None
 
     def __post_init__(self):
@@ -147,6 +156,15 @@ class SolveOptions:
             raise ValueError("multi_start_factor: must be >= 1")
         if self.time_limit is not None and not (self.time_limit > 0 and math.isfinite(self.time_limit)):
             raise ValueError(f"time_limit: must be a positive number of seconds, got {self.time_limit}")
+        if self.workers is not None and not (isinstance(self.workers, int) and self.workers >= 1):
+            raise ValueError(f"workers: must be None or an integer >= 1, got {self.workers!r}")
+
+    @property
+    def threads(self) -> int:
+        if self.workers is not None:
+            return self.workers
+        env = os.environ.get("CHDDP_THREADS", "")
+        return int(env) if env.isdigit() and int(env) >= 1 else max(1, min(2, os.cpu_count() or 1))
 
 
 @dataclass(frozen=True, eq=False)
@@ -245,6 +263,12 @@ def _num(v):
     return v if math.isfinite(v) else None
 
 
+def run_all(ctx: Context, jobs: list) -> list:
+    """Results of the zero-argument callables ``jobs``, in order, on ``options.threads`` threads
+    (:func:`chddp_opt.threads.run_all`)."""
+    return threads.run_all(jobs, ctx.options.threads)
+
+
 def choose_horizon(system: HybridSystem, path_length: float, x0: np.ndarray, options: HorizonOptions = HorizonOptions(),
                    seed: int = 0) -> int:
     """Steps for a path of the given length at ``speed_fraction`` of the system's fastest sampled
@@ -275,13 +299,19 @@ def search_horizon(ctx: Context, seed_path: SeedPath) -> tuple[int, dict, Stage1
     Ts = sorted({int(np.clip(round(f * T0), h.min_steps, h.max_steps)) for f in h.factors})
     if len(Ts) == 1:
         return Ts[0], {}, None
-    scores, runs = {}, {}
-    for T in Ts:
-        if scores and ctx.expired():
-            break
+
+    def run(i: int, T: int) -> Stage1Result | None:
+        if i > 0 and ctx.expired():
+            return None
         ref = reference_states(system, seed_path.points, x0, goal, T)
-        runs[T] = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=0.0))
-        j, _ = evaluate(system, x0, goal, tol, runs[T].us, runs[T].modes, opts.weights)
+        return solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=0.0))
+
+    scores, runs = {}, {}
+    for T, s1 in zip(Ts, run_all(ctx, [lambda i=i, T=T: run(i, T) for i, T in enumerate(Ts)])):
+        if s1 is None:
+            break
+        runs[T] = s1
+        j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
         scores[T] = j + h.step_cost * T
     best = min(scores, key=scores.get)
     return best, scores, runs[best]
@@ -334,18 +364,25 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
         ref = reference_states(system, seed_path.points, x0, goal, T)
     if p_init is not None:
         p_init = np.broadcast_to(np.asarray(p_init, float), (T, system.n_modes)).copy()
-    entries: list[Stage1Entry] = []
-    for w, start in starts or portfolio_starts(ctx, p_init):
-        if entries and ctx.expired():
-            break
+    starts = list(starts or portfolio_starts(ctx, p_init))
+
+    def run(i: int, w: float, start) -> Stage1Result | None:
+        s1 = (known or {}).get((w, start))
+        if s1 is not None or (i > 0 and ctx.expired()):
+            return s1
         p0 = p_init if start == "given" else None if start == "uniform" else \
             np.tile(np.eye(system.n_modes)[start], (T, 1))
-        s1 = (known or {}).get((w, start))
+        return solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
+                            p_init=p0, deadline=ctx.deadline)
+
+    t0 = time.perf_counter()
+    results = run_all(ctx, [lambda i=i, w=w, s=s: run(i, w, s) for i, (w, s) in enumerate(starts)])
+    if work is not None:  # wall seconds (the runs may overlap on threads)
+        work["stage1"] = work.get("stage1", 0.0) + time.perf_counter() - t0
+    entries: list[Stage1Entry] = []
+    for (w, start), s1 in zip(starts, results):
         if s1 is None:
-            s1 = solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
-                              p_init=p0, deadline=ctx.deadline)
-            if work is not None:
-                work["stage1"] = work.get("stage1", 0.0) + s1.seconds
+            break  # the time limit: no run after this one started
         if any(np.array_equal(s1.modes, e.result.modes) for e in entries):
             continue  # the same mode sequence: stage 2 would repeat itself
         j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
@@ -384,15 +421,29 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
     # the stage-1 objective ignores collisions: when a picked sequence fails in stage 2, the
     # next ones (by objective) are tried, at most k more
     rest = [e for e in entries if not any(e is q for q in picked)][:k]
+
+    def run(i: int, e: Stage1Entry) -> Candidate | None:
+        if i > 0 and ctx.expired():
+            return None
+        return replace(_finish(ctx, seed_path, T, e.result, ref), start=e.start)
+
+    # the picked ones together, then as many of the rest as could still be needed (one batch);
+    # plans are taken in order and end where the one-by-one rule would have ended them
     plans = []
-    for i, e in enumerate(picked + rest):
-        if i >= len(picked) and sum(c.success for c in plans) >= len(picked):
+    t0 = time.perf_counter()
+    done = run_all(ctx, [lambda i=i, e=e: run(i, e) for i, e in enumerate(picked)])
+    missing = len(picked) - sum(c is not None and c.success for c in done)
+    if missing > 0 and rest and done[-1] is not None:
+        done += run_all(ctx, [lambda e=e: run(1, e) for e in rest[:missing]])
+        # the one-by-one rule would also try the next ones while some of these failed
+        while sum(c is not None and c.success for c in done) < len(picked) and len(done) < len(picked) + len(rest):
+            done.append(run(1, rest[len(done) - len(picked)]))
+    if work is not None:  # wall seconds, as for stage 1
+        work["stage2"] = work.get("stage2", 0.0) + time.perf_counter() - t0
+    for i, c in enumerate(done):
+        if c is None or (i >= len(picked) and sum(p.success for p in plans) >= len(picked)):
             break
-        if plans and ctx.expired():
-            break
-        plans.append(replace(_finish(ctx, seed_path, T, e.result, ref), start=e.start))
-        if work is not None:
-            work["stage2"] = work.get("stage2", 0.0) + plans[-1].stage2.record.seconds
+        plans.append(c)
     return plans, entries[0].start
 
 
@@ -634,10 +685,24 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     known = {(0.0, "uniform"): plain} if plain is not None and horizon(seeds[0]) == T_best else None
     candidates, won = solve_plans(ctx, seeds[0], horizon(seeds[0]), work=timings, known=known)
     others = [(0.0, "uniform")] + ([won] if won != (0.0, "uniform") else [])
-    for k, sp in enumerate(seeds[1:], start=2):
+
+    def other_seed(k: int, sp: SeedPath) -> tuple[list, dict] | None:
         if expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
+            return None
+        work = {}
+        return solve_plans(ctx, sp, horizon(sp), starts=others, work=work)[0], work
+
+    t = time.perf_counter()
+    outs = run_all(ctx, [lambda k=k, sp=sp: other_seed(k, sp) for k, sp in enumerate(seeds[1:], start=2)])
+    wall, busy = time.perf_counter() - t, {"stage1": 0.0, "stage2": 0.0}
+    for out in outs:
+        if out is None:
             break
-        candidates += solve_plans(ctx, sp, horizon(sp), starts=others, work=timings)[0]
+        candidates += out[0]
+        for key in busy:
+            busy[key] += out[1].get(key, 0.0)
+    for key in busy:  # the seeds ran side by side: their wall time, split by each stage's share
+        timings[key] += wall * busy[key] / max(sum(busy.values()), 1e-12)
     if not any(c.success for c in candidates) and options.multi_start and not expired("the multi-start"):
         # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
         # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen

@@ -16,14 +16,13 @@ from __future__ import annotations
 import time
 from collections import Counter
 from dataclasses import dataclass, field
-from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
 from .costs import pseudo_huber, sparsity_tent, state_error
 from .ddp import DDPOptions, DDPResult, solve_ddp
-from .models import OCP, KnotModel, build_model
+from .models import OCP, KnotModel, build_model, model_cache
 from .objective import control_cost, goal_cost
 from .paths import resample
 from .result import StageRecord, StageStatus
@@ -97,7 +96,7 @@ def relaxed_model(system: HybridSystem, options: Stage1Options) -> KnotModel:
                           options.switch_delta)
 
 
-@lru_cache(maxsize=32)
+@model_cache
 def _relaxed_model(system: HybridSystem, tracking_delta: float, control_weight: float,
                    goal_weight: float, switch_delta: float) -> KnotModel:
     """State z = (x, q): the system state and, with several modes, the previous knot's p (so that

@@ -27,14 +27,13 @@ from __future__ import annotations
 
 import time
 from dataclasses import dataclass, field, replace
-from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
 from .ddp import DDPOptions, DDPResult, solve_ddp
 from .environment import CollisionReport, Environment, check_trajectory, place_footprint
-from .models import OCP, CallTerm, KnotModel, build_model, build_models
+from .models import OCP, CallTerm, KnotModel, build_model, build_models, model_cache
 from .objective import ObjectiveWeights, control_cost, goal_cost, one_hot
 from .regions import (RegionSet, RegionTest, obstacle_pieces, patch_regions, segment_regions,
                       segment_separating_regions, workspace_halfspaces)
@@ -266,7 +265,7 @@ def _region_slack(system: HybridSystem, rows1: np.ndarray, rows2: np.ndarray, fa
     return slack
 
 
-@lru_cache(maxsize=32)
+@model_cache
 def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeights(), faces: int = 8,
                  mode: int | None = None) -> KnotModel:
     """Original objective plus region terms over the two segments around each knot.
@@ -291,7 +290,7 @@ def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeig
     return _stage2_models(system, weights, faces, None)[0]
 
 
-@lru_cache(maxsize=32)
+@model_cache
 def _stage2_family(system: HybridSystem, weights: ObjectiveWeights, faces: int) -> tuple[KnotModel, ...]:
     return _stage2_models(system, weights, faces, tuple(range(system.n_modes)))
 

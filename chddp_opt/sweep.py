@@ -831,6 +831,7 @@ class _Lock:
 def _worker_main(conn, variants) -> None:
     """A local worker process: warm once, then run jobs from the pipe until it closes."""
     warnings.simplefilter("ignore")
+    os.environ["CHDDP_THREADS"] = "1"  # the processes share the cores; a solve needs no threads
     try:
         warm_worker(variants)
     except Exception:  # warming is an optimisation; jobs report their own errors

@@ -11,7 +11,8 @@ PKG = Path(__file__).resolve().parents[1] / "chddp_opt"
 
 # lower rank = lower layer; a module may import only from strictly lower ranks
 RANK = {
-    "compiled": 0, "costs": 0, "paths": 0, "environment": 0, "files": 0,
+    "threads": 0, "costs": 0, "paths": 0, "environment": 0, "files": 0,
+    "compiled": 1,  # compiles on the thread that runs a pool of solves (threads.on_caller)
     "systems": 1,
     "models": 2,
     "ddp": 3, "objective": 3, "problem": 3,

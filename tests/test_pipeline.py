@@ -7,6 +7,7 @@ collision check ``check_trajectory``, the control bounds and ``objective.evaluat
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import numpy as np
@@ -140,10 +141,10 @@ def stage2_records(iris_cache):
     out = {}
     real_stage2, real_ddp = pipeline_mod.solve_stage2, stage2_mod.solve_ddp
     for path in STAGE2_PROBLEMS:
-        runs, accepted, current = [], [], {}
+        runs, accepted, current = [], [], threading.local()  # stage-2 runs go on several threads
 
         def stage2_spy(system, x0, goal, tol, modes, *args, **kwargs):
-            current["modes"] = np.array(modes)
+            current.modes = np.array(modes)
             res = real_stage2(system, x0, goal, tol, modes, *args, **kwargs)
             runs.append(dict(modes=np.array(modes), result=res))
             return res
@@ -155,7 +156,7 @@ def stage2_records(iris_cache):
             def accept_spy(xs, ws):
                 ok = accept(xs, ws)
                 if ok:
-                    accepted.append((np.array(xs), np.array(ws), current["modes"]))
+                    accepted.append((np.array(xs), np.array(ws), current.modes))
                 return ok
 
             return real_ddp(ocp, ws_init, options, accept=accept_spy)

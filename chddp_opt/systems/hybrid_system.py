@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import hashlib
+import threading
 from collections.abc import Sequence
 from functools import cached_property
 
 import casadi as ca
 import numpy as np
+
+_LOCK = threading.RLock()
 
 
 def rk4(f: ca.Function, x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
@@ -133,7 +136,7 @@ class HybridSystem:
     def next_states(self, xs: np.ndarray, us: np.ndarray) -> np.ndarray:
         """Next state under every mode: (T, N_a, n) from xs (T, n) and us (T, m)."""
         T = len(us)
-        out = np.asarray(self._all_steps_fn.map(T)(np.asarray(xs, float).T, np.asarray(us, float).T))
+        out = np.asarray(self._mapped("all", T)(np.asarray(xs, float).T, np.asarray(us, float).T))
         return out.T.reshape(T, self.n_modes, self.n)
 
     def rollout(self, x0: np.ndarray, us: np.ndarray, modes: np.ndarray) -> np.ndarray:
@@ -144,14 +147,19 @@ class HybridSystem:
         xs = np.empty((T + 1, self.n))
         xs[0] = x0
         if T:
-            xs[1:] = np.asarray(self._rollout_fn(T)(np.asarray(x0, float), np.asarray(us, float).T, P.T)).T
+            xs[1:] = np.asarray(self._mapped("rollout", T)(np.asarray(x0, float), np.asarray(us, float).T,
+                                                             P.T)).T
         return xs
 
-    def _rollout_fn(self, T: int) -> ca.Function:
-        cache = self.__dict__.setdefault("_rollouts", {})
-        if T not in cache:
-            cache[T] = self._step_fn.mapaccum(T)
-        return cache[T]
+    def _mapped(self, kind: str, T: int) -> ca.Function:
+        """The step over T knots ("all": every mode, ``map``; "rollout": ``mapaccum``), built once
+        per T under a lock (CasADi's symbolic layer is not thread-safe; the pipeline solves on
+        several threads)."""
+        with _LOCK:
+            cache = self.__dict__.setdefault("_maps", {})
+            if (kind, T) not in cache:
+                cache[kind, T] = self._all_steps_fn.map(T) if kind == "all" else self._step_fn.mapaccum(T)
+            return cache[kind, T]
 
     def config(self, xs: np.ndarray) -> np.ndarray:
         """Poses (N, 3) = (x, y, theta) from states (N, n); theta = 0 without orientation."""

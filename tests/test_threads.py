@@ -1,0 +1,84 @@
+"""Independent runs on threads: same results as one after the other, caller-side work on the
+caller, and an interruption that ends the pool instead of hanging it."""
+
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from chddp_opt.threads import Cancelled, on_caller, run_all
+
+
+def test_results_in_order_and_equal_to_sequential():
+    jobs = [lambda i=i: (time.sleep(0.01 * (5 - i)), i * i)[1] for i in range(6)]
+    assert run_all(jobs, 3) == [job() for job in jobs] == [0, 1, 4, 9, 16, 25]
+
+
+def test_work_runs_on_several_threads_and_on_caller_on_the_calling_thread():
+    seen, caller = [], []
+    barrier = threading.Barrier(2, timeout=10)  # both jobs must be running at once
+
+    def job():
+        barrier.wait()
+        seen.append(threading.get_ident())
+        caller.append(on_caller(threading.get_ident))
+
+    run_all([job, job], 2)
+    assert len(set(seen)) == 2 and threading.get_ident() not in seen
+    assert caller == [threading.get_ident()] * 2
+
+
+def test_nested_pools_run_in_the_worker():
+    def outer():
+        return run_all([threading.get_ident, threading.get_ident], 2)
+
+    inner = run_all([outer, outer], 2)
+    assert all(a == b for a, b in inner)  # each inner pair ran in its own worker
+
+
+def test_a_job_error_is_raised():
+    def bad():
+        raise ValueError("boom")
+
+    with pytest.raises(ValueError, match="boom"):
+        run_all([lambda: 1, bad], 2)
+
+
+def test_an_interrupted_caller_cancels_waiting_workers_and_reraises():
+    """As when Ctrl-C reaches the main thread while it compiles a model for a worker."""
+    outcome = []
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    def asks():
+        try:
+            on_caller(interrupted)
+        except Cancelled:
+            outcome.append("cancelled")
+            raise
+
+    def slow():
+        time.sleep(0.2)
+        outcome.append("finished")
+
+    t = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        run_all([asks, slow] + [slow] * 20, 2)
+    assert "cancelled" in outcome
+    assert outcome.count("finished") <= 2  # the queued jobs were not started
+    assert time.perf_counter() - t < 5
+
+
+def test_pipeline_threads_give_the_same_result(tmp_path):
+    from chddp_opt.pipeline import SolveOptions, solve
+    from chddp_opt.problem import load_problem
+
+    problem = load_problem(Path(__file__).resolve().parents[1] / "problems" / "box_homotopy.yaml")
+    one, two = (solve(problem, SolveOptions(workers=w, cache_dir=str(tmp_path))) for w in (1, 2))
+    assert one.cost == two.cost
+    np.testing.assert_array_equal(one.us, two.us)
+    np.testing.assert_array_equal(one.modes, two.modes)
+    assert [c.cost for c in one.candidates] == [c.cost for c in two.candidates]
