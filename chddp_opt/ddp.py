@@ -83,7 +83,7 @@ def _dims(n: int, m: int) -> tuple[tuple, tuple]:
 
 
 @nb.njit(cache=True, nogil=True)
-def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_iter):
+def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_iter, nshape, mshape):
     """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
 
     Primal active set from d = 0 (feasible: the nominal control satisfies the bounds).
@@ -91,7 +91,7 @@ def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_i
     is not positive definite on the free set, or QP_MAX_ITER if the active set did not settle
     within max_iter changes (the caller raises the regularisation in both cases).
     """
-    m, n = Qux.shape  # run-time sizes: one compile serves every model (see _dims)
+    n, m = len(nshape), len(mshape)  # compile-time constants (see _dims)
     # state: 0 free, -1 at lower, +1 at upper, 2 fixed (lo == hi); idx: free indices
     for i in range(m):
         d[i] = 0.0
@@ -324,6 +324,7 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recomput
     lo = np.empty(m)
     hi = np.empty(m)
     qd = np.empty(m)  # Quu d
+    QK = np.empty((m, n))  # Quu K
     state = np.empty(m, np.int64)
     idx = np.empty(m, np.int64)
     no_eq = True
@@ -382,7 +383,8 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recomput
         if _interior_newton(Huu, Qu, lo, hi, Qux, d, Kt, free[t], L, y, tmp, no_eq, nshape, mshape):
             code = QP_OK
         else:
-            code = _qp_ws(Huu, Qu, lo, hi, a, Qux, d, Kt, free[t], L, HF, y, z, tmp, state, idx, qp_iter)
+            code = _qp_ws(Huu, Qu, lo, hi, a, Qux, d, Kt, free[t], L, HF, y, z, tmp, state, idx, qp_iter,
+                          nshape, mshape)
         if code != QP_OK:
             if native:  # a retry with a larger mu reuses D: fill the knots not reached
                 for tt in range(t):
@@ -408,14 +410,17 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recomput
             for r in range(m):
                 s += Kt[r, i] * (qd[r] + Qu[r]) + Qux[r, i] * d[r]
             Vx[i] = s
+        for r in range(m):  # Quu K, once per knot (the same sums as inline, so the same bits)
+            for j in range(n):
+                qk = 0.0
+                for c in range(m):
+                    qk += Quu[r, c] * Kt[c, j]
+                QK[r, j] = qk
         for i in range(n):
             for j in range(i, n):
                 s = Qxx[i, j]
                 for r in range(m):
-                    qk = 0.0
-                    for c in range(m):
-                        qk += Quu[r, c] * Kt[c, j]
-                    s += Kt[r, i] * (qk + Qux[r, j]) + Qux[r, i] * Kt[r, j]
+                    s += Kt[r, i] * (QK[r, j] + Qux[r, j]) + Qux[r, i] * Kt[r, j]
                 Vxx[i, j] = s
                 Vxx[j, i] = s
     return QP_OK, dV1, dV2, step_sum / T if T else 0.0
@@ -425,7 +430,7 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter) -> int:
     """The knot QP for H (m, m), Qux (m, n), with its own integer work arrays."""
     m, n = Qux.shape
     return _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, np.zeros(m, np.int64),
-                  np.empty(m, np.int64), max_iter)
+                  np.empty(m, np.int64), max_iter, *_dims(n, m))
 
 
 def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
