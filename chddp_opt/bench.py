@@ -214,7 +214,7 @@ def shipped_problems() -> list[str]:
     return sorted(str(p) for p in root.glob("*.yaml"))
 
 
-def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None) -> list[dict]:
+def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None, one_thread: bool = True) -> list[dict]:
     """Wall time of the whole pipeline and of each stage on each problem (default: the shipped
     ones), cold and warm, interleaved over the problems round by round.
 
@@ -224,6 +224,9 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None) -> lis
     - ``cold_*``: ``cold_runs`` rounds, each with an empty IRIS cache for every problem (regions
       computed; compiled code already loaded).
     - ``warm_*``: ``runs`` rounds with the IRIS regions cached (a user's second run).
+    - ``one_thread_*`` (with ``one_thread``): the same warm runs with ``workers=1``, interleaved
+      with them; ``thread_speedup`` = one_thread_median_s / warm_median_s (the result is the
+      same: ``same_result``).
     Minimum and median of each; the stage times (regions_s, seed_s, stage1_s, stage2_s) are warm
     medians (``median_total_s`` = warm_median_s). ``cost_spread``: max - min cost over all
     runs (0 when the pipeline is deterministic). ``options``: base SolveOptions (its cache_dir is
@@ -238,11 +241,12 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None) -> lis
     base = options or SolveOptions()
     problems = [load_problem(p) for p in (paths or shipped_problems())]
     first, cold, warm = {}, {p.name: [] for p in problems}, {p.name: [] for p in problems}
+    single = {p.name: [] for p in problems}
     costs = {p.name: [] for p in problems}
 
-    def timed(problem, cache: str):
+    def timed(problem, cache: str, **changes):
         t = time.perf_counter()
-        r = solve(problem, replace(base, cache_dir=cache))
+        r = solve(problem, replace(base, cache_dir=cache, **changes))
         costs[problem.name].append(r.cost)
         return time.perf_counter() - t, r
 
@@ -255,6 +259,8 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None) -> lis
         for _ in range(runs):
             for i, problem in enumerate(problems):
                 warm[problem.name].append(timed(problem, os.path.join(root, f"first{i}")))
+                if one_thread:
+                    single[problem.name].append(timed(problem, os.path.join(root, f"first{i}"), workers=1))
     rows = []
     for problem in problems:
         name = problem.name
@@ -273,6 +279,12 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None) -> lis
                    median_total_s=round(statistics.median(w), 4), regions_s=med("regions"),
                    seed_s=med("seed"), stage1_s=med("stage1"), stage2_s=med("stage2"))
         row["compile_s"] = round(max(0.0, first[name] - min(c)), 4) if c else None
+        if single[name]:
+            one = [t for t, _ in single[name]]
+            row.update(one_thread_min_s=round(min(one), 4), one_thread_median_s=round(statistics.median(one), 4),
+                       thread_speedup=round(statistics.median(one) / statistics.median(w), 3),
+                       same_result=all(r.cost == res[0].cost and np.array_equal(r.us, res[0].us)
+                                       for _, r in single[name]))
         rows.append(row)
     return rows
 

@@ -556,10 +556,12 @@ def _bench(args) -> int:
     if args.json:
         _out(json.dumps(rows))
     else:
-        _out(f"{'problem':<20} {'total':>7} {'regions':>8} {'seed':>7} {'stage1':>7} {'stage2':>7}  success")
+        _out(f"{'problem':<20} {'total':>7} {'regions':>8} {'seed':>7} {'stage1':>7} {'stage2':>7} "
+             f"{'1 thread':>8} {'speedup':>7}  success")
         for r in rows:
             _out(f"{r['problem']:<20} {r['median_total_s']:>7.2f} {r['regions_s']:>8.2f} {r['seed_s']:>7.3f} "
-                 f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f}  {r['success']}")
+                 f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f} {r['one_thread_median_s']:>8.2f} "
+                 f"{r['thread_speedup']:>7.2f}  {r['success'] and r['same_result']}")
     return EXIT_SOLVED
 
 

@@ -44,6 +44,7 @@ from numba import types
 from numba.extending import intrinsic
 
 from .compiled import compile_functions, library_of
+from .threads import on_caller
 
 
 _BUILD_LOCK = threading.RLock()
@@ -280,10 +281,15 @@ class _Library:
 
     def functions(self) -> list[ca.Function]:
         if self._out is None:
-            with self._lock:
-                if self._out is None:
-                    self._out = compile_functions(self.sources, self.name)
+            # built by the thread that runs the pool (threads.on_caller), which alone takes the
+            # lock: a worker must not hold it while it waits for that thread
+            on_caller(self._build)
         return self._out
+
+    def _build(self) -> None:
+        with self._lock:
+            if self._out is None:
+                self._out = compile_functions(self.sources, self.name)
 
 
 @dataclass(frozen=True, eq=False)

@@ -354,8 +354,8 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
     entry per distinct mode sequence, lowest objective first.
 
     starts: (switching weight, start) pairs (default :func:`portfolio_starts`). p_init: (N_a,) or
-    (T, N_a); ref: (T+1, n) (default: the seed path resampled); us_init: (T, m). work: stage-1
-    seconds are added to its "stage1" entry. known: {start: Stage1Result} already solved with
+    (T, N_a); ref: (T+1, n) (default: the seed path resampled); us_init: (T, m). work: the runs'
+    seconds (which overlap on threads) are added to its "stage1" entry. known: {start: Stage1Result} already solved with
     these arguments (the horizon search's plain run), used instead of solving again.
     """
     system, problem, opts = ctx.system, ctx.problem, ctx.options
@@ -375,14 +375,13 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
         return solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
                             p_init=p0, deadline=ctx.deadline)
 
-    t0 = time.perf_counter()
     results = run_all(ctx, [lambda i=i, w=w, s=s: run(i, w, s) for i, (w, s) in enumerate(starts)])
-    if work is not None:  # wall seconds (the runs may overlap on threads)
-        work["stage1"] = work.get("stage1", 0.0) + time.perf_counter() - t0
     entries: list[Stage1Entry] = []
     for (w, start), s1 in zip(starts, results):
         if s1 is None:
             break  # the time limit: no run after this one started
+        if work is not None and s1 is not (known or {}).get((w, start)):
+            work["stage1"] = work.get("stage1", 0.0) + s1.seconds
         if any(np.array_equal(s1.modes, e.result.modes) for e in entries):
             continue  # the same mode sequence: stage 2 would repeat itself
         j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
@@ -407,15 +406,22 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
                 ref: np.ndarray | None = None, us_init: np.ndarray | None = None,
                 starts: list | None = None, work: dict | None = None, known: dict | None = None
                 ) -> tuple[list[Candidate], tuple]:
-    """Stage 1 (:func:`stage1_portfolio`; ``known`` goes to it) then stage 2 on up to ``options.stage2_runs`` of its
-    mode sequences (:func:`pareto_pick`), and on as many more (lowest stage-1 objective first)
-    while fewer than that succeeded; returns every stage-2 plan and the start that gave the
+    """Stage 1 (:func:`stage1_portfolio`; ``known`` goes to it) then stage 2 on its mode
+    sequences (:func:`stage2_plans`); returns every stage-2 plan and the start that gave the
     lowest stage-1 objective.
 
-    Pure in ``ctx``: the result depends only on its arguments. work: seconds spent in stage 1
-    and stage 2 are added to its "stage1" and "stage2" entries.
+    Pure in ``ctx``: the result depends only on its arguments. work: the seconds of the stage-1
+    and stage-2 runs (which overlap on threads) are added to its "stage1" and "stage2" entries.
     """
     ref, entries = stage1_portfolio(ctx, seed_path, T, p_init, ref, us_init, starts, work, known)
+    return stage2_plans(ctx, seed_path, T, ref, entries, work), entries[0].start
+
+
+def stage2_plans(ctx: Context, seed_path: SeedPath, T: int, ref: np.ndarray, entries: list[Stage1Entry],
+                 work: dict | None = None) -> list[Candidate]:
+    """Stage 2 on up to ``options.stage2_runs`` of the stage-1 entries' mode sequences
+    (:func:`pareto_pick`), and on as many more (lowest stage-1 objective first) while fewer than
+    that succeeded; every stage-2 plan, in that order. work: as for :func:`solve_plans`."""
     k = ctx.options.stage2_runs
     picked = pareto_pick(entries, k)
     # the stage-1 objective ignores collisions: when a picked sequence fails in stage 2, the
@@ -429,8 +435,6 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
 
     # the picked ones together, then as many of the rest as could still be needed (one batch);
     # plans are taken in order and end where the one-by-one rule would have ended them
-    plans = []
-    t0 = time.perf_counter()
     done = run_all(ctx, [lambda i=i, e=e: run(i, e) for i, e in enumerate(picked)])
     missing = len(picked) - sum(c is not None and c.success for c in done)
     if missing > 0 and rest and done[-1] is not None:
@@ -438,13 +442,22 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
         # the one-by-one rule would also try the next ones while some of these failed
         while sum(c is not None and c.success for c in done) < len(picked) and len(done) < len(picked) + len(rest):
             done.append(run(1, rest[len(done) - len(picked)]))
-    if work is not None:  # wall seconds, as for stage 1
-        work["stage2"] = work.get("stage2", 0.0) + time.perf_counter() - t0
+    if work is not None:
+        work["stage2"] = work.get("stage2", 0.0) + sum(c.stage2.record.seconds for c in done if c is not None)
+    plans = []
     for i, c in enumerate(done):
         if c is None or (i >= len(picked) and sum(p.success for p in plans) >= len(picked)):
             break
         plans.append(c)
-    return plans, entries[0].start
+    return plans
+
+
+def _add_wall(timings: dict, busy: dict, wall: float) -> None:
+    """timings' "stage1" and "stage2" grow by ``wall`` seconds, split by each stage's share of
+    ``busy`` (the seconds of the runs, which overlap on threads)."""
+    total = busy.get("stage1", 0.0) + busy.get("stage2", 0.0)
+    for key in ("stage1", "stage2"):
+        timings[key] = timings.get(key, 0.0) + (wall * busy.get(key, 0.0) / total if total > 0 else 0.0)
 
 
 def solve_candidate(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | None = None,
@@ -593,8 +606,10 @@ def solve_from_trajectory(problem: Problem, xs: np.ndarray, us: np.ndarray, mode
     timings = dict(regions=time.perf_counter() - t, seed=0.0, stage1=0.0, stage2=0.0)
     ctx = Context(problem, system, env, regions, options)
     if how == "stage1":
+        t, busy = time.perf_counter(), {}
         candidates, _ = solve_plans(ctx, sp, len(modes), p_init=np.eye(system.n_modes)[modes], ref=xs,
-                                    us_init=us, work=timings)
+                                    us_init=us, work=busy)
+        _add_wall(timings, busy, time.perf_counter() - t)
     else:
         candidates = [solve_candidate_fixed_modes(ctx, sp, us, modes)]
         timings["stage2"] = candidates[0].stage2.record.seconds
@@ -678,13 +693,20 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         h = options.horizon
         return int(np.clip(round(T_best * sp.length / max(seeds[0].length, 1e-9)), h.min_steps, h.max_steps))
 
-    t = time.perf_counter()
     # the whole portfolio on the shortest seed; on the others plain HDDP and the start that gave
-    # the shortest seed its lowest stage-1 objective
+    # the shortest seed its lowest stage-1 objective. The shortest seed's stage-2 runs and the
+    # other seeds run side by side (their stage 1 needs only that start).
     # the horizon search's plain stage-1 run at the chosen T is the portfolio's first run
-    known = {(0.0, "uniform"): plain} if plain is not None and horizon(seeds[0]) == T_best else None
-    candidates, won = solve_plans(ctx, seeds[0], horizon(seeds[0]), work=timings, known=known)
+    t, busy = time.perf_counter(), {}
+    T0 = horizon(seeds[0])
+    known = {(0.0, "uniform"): plain} if plain is not None and T0 == T_best else None
+    ref0, entries0 = stage1_portfolio(ctx, seeds[0], T0, work=busy, known=known)
+    won = entries0[0].start
     others = [(0.0, "uniform")] + ([won] if won != (0.0, "uniform") else [])
+
+    def first_seed() -> tuple[list, dict]:
+        work = {}
+        return stage2_plans(ctx, seeds[0], T0, ref0, entries0, work), work
 
     def other_seed(k: int, sp: SeedPath) -> tuple[list, dict] | None:
         if expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
@@ -692,22 +714,19 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         work = {}
         return solve_plans(ctx, sp, horizon(sp), starts=others, work=work)[0], work
 
-    t = time.perf_counter()
-    outs = run_all(ctx, [lambda k=k, sp=sp: other_seed(k, sp) for k, sp in enumerate(seeds[1:], start=2)])
-    wall, busy = time.perf_counter() - t, {"stage1": 0.0, "stage2": 0.0}
-    for out in outs:
+    candidates = []
+    for out in run_all(ctx, [first_seed] + [lambda k=k, sp=sp: other_seed(k, sp)
+                                            for k, sp in enumerate(seeds[1:], start=2)]):
         if out is None:
             break
         candidates += out[0]
-        for key in busy:
-            busy[key] += out[1].get(key, 0.0)
-    for key in busy:  # the seeds ran side by side: their wall time, split by each stage's share
-        timings[key] += wall * busy[key] / max(sum(busy.values()), 1e-12)
+        for key, v in out[1].items():
+            busy[key] = busy.get(key, 0.0) + v
+    _add_wall(timings, busy, time.perf_counter() - t)
     if not any(c.success for c in candidates) and options.multi_start and not expired("the multi-start"):
         # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
         # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
         # here, with more steps (slow modes need them)
-        T0 = horizon(seeds[0])
         singles = list(range(system.n_modes)) if system.n_modes > 1 else []
         starts = [(T0, a) for a in singles]
         if problem.horizon is None:
@@ -715,8 +734,10 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         for T, a in starts:
             if expired("the multi-start"):
                 break
+            t, busy = time.perf_counter(), {}
             c = solve_plans(ctx, seeds[0], T, None if a is None else np.eye(system.n_modes)[a],
-                            starts=[(0.0, "uniform" if a is None else "given")], work=timings)[0][0]
+                            starts=[(0.0, "uniform" if a is None else "given")], work=busy)[0][0]
+            _add_wall(timings, busy, time.perf_counter() - t)
             how = f"multi-start T={T}" + ("" if a is None else f" from mode {a}")
             candidates.append(replace(c, note=f"{how}; {c.note}".rstrip("; ")))
             if c.success:

@@ -1,46 +1,129 @@
 """Independent runs on threads, with what must stay on the calling thread kept there.
 
 :func:`run_all` runs zero-argument jobs on a few threads (the DDP kernels release the GIL) and
-returns their results in order. While they run, the calling thread serves the requests that
-workers hand it with :func:`on_caller`: compiling a model (the compiler must be a child process
-that the thread receiving Ctrl-C or SIGTERM can stop and clean up after; Python delivers
-signals to the main thread only). When the calling thread is interrupted, jobs not yet started
-are cancelled, workers waiting on it get :class:`Cancelled`, the running jobs end (each within
-one stage run) and the interruption is raised again: nothing is left half-built.
+returns their results in order. Calls nest: a job may call :func:`run_all` again, and its jobs
+join the same pool. A thread waiting for its jobs runs them itself, or another waiting job, so
+nesting never deadlocks and no thread idles while work is queued. The thread that made the
+outermost call is one of the workers; while waiting, it also serves the requests other workers
+hand it with :func:`on_caller`: compiling a model (the compiler must be a child process that
+the thread receiving Ctrl-C or SIGTERM can stop and clean up after; Python delivers signals to
+the main thread only). When that thread is interrupted, queued jobs are dropped, workers that
+ask it for something get :class:`Cancelled`, the running jobs end (each within one stage run)
+and the interruption is raised again: nothing is left half-built.
 """
 
 from __future__ import annotations
 
-import queue
 import threading
+from collections import deque
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
 
 __all__ = ["Cancelled", "on_caller", "run_all"]
 
 
 class Cancelled(Exception):
-    """The thread that runs the pool was interrupted while this worker waited on it."""
+    """The pool's calling thread was interrupted; this job's work is not needed any more."""
 
 
-_local = threading.local()  # .pool: the _Pool a worker thread belongs to
+_local = threading.local()  # .pool: the _Pool a thread works for
+
+
+class _Batch:
+    """The jobs of one run_all call: results by index, and how many are still to finish."""
+
+    def __init__(self, jobs: list[Callable]):
+        self.jobs, self.results, self.errors = jobs, [None] * len(jobs), [None] * len(jobs)
+        self.left = len(jobs)
 
 
 class _Pool:
     def __init__(self):
-        self.requests: queue.Queue = queue.Queue()  # (fn, done event, box) or None (a job ended)
+        self.cond = threading.Condition()
+        self.queue: deque = deque()  # (batch, index) not yet started
+        self.requests: deque = deque()  # (fn, done event, box) for the calling thread
         self.cancelled = False
+        self.closed = False
+
+    def take(self, batch: _Batch | None = None):
+        """A queued job, preferring one of ``batch`` (newest first); None when none (cond held)."""
+        if batch is not None:
+            for item in reversed(self.queue):
+                if item[0] is batch:
+                    self.queue.remove(item)
+                    return item
+        return self.queue.popleft() if self.queue else None
+
+    def run(self, item) -> None:
+        batch, i = item
+        try:
+            batch.results[i] = batch.jobs[i]()
+        except Exception as e:  # noqa: BLE001 - raised by the batch's run_all
+            batch.errors[i] = e
+        except BaseException as e:  # an interruption (calling thread): raised now, through run_all
+            batch.errors[i] = e
+            raise
+        finally:
+            with self.cond:
+                batch.left -= 1
+                self.cond.notify_all()
+
+    def worker(self) -> None:
+        _local.pool = self
+        while True:
+            with self.cond:
+                while not self.queue and not self.closed:
+                    self.cond.wait()
+                if self.closed and not self.queue:
+                    return
+                item = self.take()
+            self.run(item)
+
+    def wait(self, batch: _Batch, caller: bool) -> None:
+        """Until batch is done: run its queued jobs, then any others; the caller also serves
+        requests."""
+        while True:
+            with self.cond:
+                while True:
+                    if caller and self.requests:
+                        request, item = self.requests.popleft(), None
+                        break
+                    request = None
+                    if batch.left == 0:
+                        return
+                    item = self.take(batch)
+                    if item is not None:
+                        break
+                    self.cond.wait()
+            if request is not None:
+                _serve(request)
+            else:
+                self.run(item)
+
+
+def _serve(request) -> None:
+    fn, done, box = request
+    try:
+        box["value"] = fn()
+    except Exception as e:  # noqa: BLE001 - handed to the worker that asked
+        box["error"] = e
+    except BaseException:
+        box["error"] = Cancelled()
+        done.set()
+        raise
+    done.set()
 
 
 def on_caller(fn: Callable):
-    """fn() on the thread that runs this worker's pool (here, outside a pool)."""
+    """fn() on the thread that made the outermost :func:`run_all` call (here, outside a pool)."""
     pool = getattr(_local, "pool", None)
-    if pool is None:
+    if pool is None or getattr(_local, "caller", False):
         return fn()
-    if pool.cancelled:
-        raise Cancelled()
     done, box = threading.Event(), {}
-    pool.requests.put((fn, done, box))
+    with pool.cond:
+        if pool.cancelled:
+            raise Cancelled()
+        pool.requests.append((fn, done, box))
+        pool.cond.notify_all()
     done.wait()
     if "error" in box:
         raise box["error"]
@@ -48,54 +131,67 @@ def on_caller(fn: Callable):
 
 
 def run_all(jobs: list[Callable], workers: int) -> list:
-    """[job() for job in jobs], computed on up to ``workers`` threads. Jobs started from inside a
-    worker run in that worker (no nested pools). The first exception of a job is raised."""
-    workers = min(int(workers), len(jobs))
-    if workers <= 1 or getattr(_local, "pool", None) is not None:
+    """[job() for job in jobs], computed on up to ``workers`` threads in all (the caller
+    included; inside a pool, on that pool's threads). The first exception by job order is
+    raised once every job has ended."""
+    jobs = list(jobs)
+    pool = getattr(_local, "pool", None)
+    if pool is None and (int(workers) <= 1 or len(jobs) <= 1):
         return [job() for job in jobs]
-    state = _Pool()
-
-    def enter():
-        _local.pool = state
-
-    def wrapped(job):
-        try:
-            return job()
-        finally:
-            state.requests.put(None)
-
-    executor = ThreadPoolExecutor(workers, initializer=enter)
-    futures = [executor.submit(wrapped, job) for job in jobs]
-    ended = 0
+    batch = _Batch(jobs)
+    if pool is not None:  # nested: the jobs join the running pool
+        with pool.cond:
+            if pool.cancelled:
+                raise Cancelled()
+            pool.queue.extend((batch, i) for i in range(len(jobs)))
+            pool.cond.notify_all()
+        pool.wait(batch, caller=getattr(_local, "caller", False))
+        return _results(batch)
+    pool = _Pool()
+    pool.queue.extend((batch, i) for i in range(len(jobs)))
+    threads = [threading.Thread(target=pool.worker, name=f"chddp-worker-{k}", daemon=True)
+               for k in range(int(workers) - 1)]
+    _local.pool, _local.caller = pool, True
     try:
-        while ended < len(futures):
-            item = state.requests.get()
-            if item is None:
-                ended += 1
-                continue
-            fn, done, box = item
-            try:
-                box["value"] = fn()
-            except Exception as e:  # noqa: BLE001 - handed to the worker that asked
-                box["error"] = e
-            except BaseException:
-                box["error"] = Cancelled()
-                done.set()
-                raise
-            done.set()
+        for t in threads:
+            t.start()
+        pool.wait(batch, caller=True)
     except BaseException:
-        state.cancelled = True
-        for f in futures:
-            f.cancel()
-        running = sum(not f.cancelled() for f in futures) - ended
-        while running > 0:  # fail every later request; wait for the running jobs to end
-            item = state.requests.get()
-            if item is None:
-                running -= 1
-            else:
-                item[2]["error"] = Cancelled()
-                item[1].set()
-        executor.shutdown(wait=True)
+        with pool.cond:
+            pool.cancelled = True
+            pool.queue.clear()
+            requests = list(pool.requests)
+            pool.requests.clear()
+        for fn, done, box in requests:
+            box["error"] = Cancelled()
+            done.set()
+        _close(pool, threads, cancel=True)
         raise
-    executor.shutdown(wait=True)
-    return [f.result() for f in futures]
+    finally:
+        _local.pool, _local.caller = None, False
+    _close(pool, threads)
+    return _results(batch)
+
+
+def _close(pool: _Pool, threads: list, cancel: bool = False) -> None:
+    """Stop the workers once the queue is empty (after a cancel, requests arriving while they
+    finish their jobs are refused)."""
+    with pool.cond:
+        pool.closed = True
+        pool.cond.notify_all()
+    for t in threads:
+        while t.is_alive():
+            t.join(0.05)
+            if cancel:
+                with pool.cond:
+                    for fn, done, box in pool.requests:
+                        box["error"] = Cancelled()
+                        done.set()
+                    pool.requests.clear()
+
+
+def _results(batch: _Batch) -> list:
+    for e in batch.errors:
+        if e is not None:
+            raise e
+    return batch.results

@@ -121,6 +121,7 @@ def test_pipeline_bench_reports_cold_and_warm():
     (r,) = rows
     assert r["success"] and r["cost_spread"] <= 1e-9 * max(1.0, abs(r["cost"]))
     assert r["warm_min_s"] <= r["warm_median_s"] and r["cold_min_s"] > 0 and r["first_s"] > 0
+    assert r["same_result"] and r["one_thread_median_s"] > 0  # threads change the time, not the plan
 
 
 @pytest.mark.parametrize("name", ["box_pushing", "dubins_gears", "hybrid_integrator"])

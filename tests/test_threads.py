@@ -26,16 +26,23 @@ def test_work_runs_on_several_threads_and_on_caller_on_the_calling_thread():
         caller.append(on_caller(threading.get_ident))
 
     run_all([job, job], 2)
-    assert len(set(seen)) == 2 and threading.get_ident() not in seen
+    assert len(set(seen)) == 2  # the calling thread is one of the two workers
     assert caller == [threading.get_ident()] * 2
 
 
-def test_nested_pools_run_in_the_worker():
-    def outer():
-        return run_all([threading.get_ident, threading.get_ident], 2)
+def test_nested_jobs_join_the_pool():
+    """A job's own run_all uses the pool's other threads (two inner jobs meet at a barrier)."""
+    barrier = threading.Barrier(2, timeout=10)
 
-    inner = run_all([outer, outer], 2)
-    assert all(a == b for a, b in inner)  # each inner pair ran in its own worker
+    def inner(i):
+        barrier.wait()
+        return i, threading.get_ident()
+
+    def outer():
+        return run_all([lambda: inner(0), lambda: inner(1)], 2)
+
+    a, b = run_all([outer, lambda: None], 2)[0]  # two jobs: a pool, which outer's jobs join
+    assert (a[0], b[0]) == (0, 1) and a[1] != b[1]
 
 
 def test_a_job_error_is_raised():
