@@ -1,7 +1,7 @@
 """The ``chddp`` command (SPEC 7).
 
     chddp solve PROBLEM.yaml [--method chddp|kdrrt|kdrrt+chddp|miqp] [--seed N] [--out DIR]
-                [--plot] [--animate] [--time-limit S] [--quiet] [--debug]
+                [--plot] [--animate] [--time-limit S] [--threads N] [--quiet] [--debug]
     chddp bench speed [--json]
     chddp bench pipeline [--json] [--runs N] [PROBLEM.yaml ...]
     chddp bench quality [--json] [PROBLEM.yaml ...]
@@ -118,6 +118,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--animate", action="store_true", help="write DIR/solution.gif")
     s.add_argument("--time-limit", type=_time_limit, default=None, metavar="S",
                    help="wall-clock budget in seconds (positive)")
+    s.add_argument("--threads", type=_int_in((1, 256)), default=None, metavar="N",
+                   help="threads per solve (default $CHDDP_THREADS, else min(2, CPU count)); "
+                        "the plan does not depend on it")
     s.add_argument("--quiet", action="store_true")
     s.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     b = sub.add_parser("bench", help="benchmarks")
@@ -480,7 +483,7 @@ def _solve(args) -> int:
 
     _quiet_native_logs()
     iris = writable_folder("iris")
-    options = SolveOptions(seed=args.seed, cache_dir=None if iris is None else str(iris))
+    options = SolveOptions(seed=args.seed, cache_dir=None if iris is None else str(iris), workers=args.threads)
     try:
         result = chddp_opt.solve(problem, options, method=args.method, seed=args.seed,
                                  time_limit=args.time_limit)

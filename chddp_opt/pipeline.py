@@ -355,8 +355,9 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
 
     starts: (switching weight, start) pairs (default :func:`portfolio_starts`). p_init: (N_a,) or
     (T, N_a); ref: (T+1, n) (default: the seed path resampled); us_init: (T, m). work: the runs'
-    seconds (which overlap on threads) are added to its "stage1" entry. known: {start: Stage1Result} already solved with
-    these arguments (the horizon search's plain run), used instead of solving again.
+    seconds (which overlap on threads) are added to its "stage1" entry. known: {start:
+    Stage1Result} already solved with these arguments (the horizon search's plain run), used
+    instead of solving again. The runs go on the solve's threads (:func:`run_all`).
     """
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)

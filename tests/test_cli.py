@@ -400,6 +400,21 @@ def test_time_limit_must_be_positive_and_finite(capsys, limit):
     assert rc == 2 and "--time-limit" in _one_stderr_line(err)
 
 
+@pytest.mark.parametrize("threads", ["0", "-2", "1.5", "many"])
+def test_threads_must_be_a_positive_integer(capsys, threads):
+    rc, _, err = _cli(["solve", MAZE, f"--threads={threads}"], capsys)
+    assert rc == 2 and "--threads" in _one_stderr_line(err)
+
+
+def test_threads_reach_the_solver(monkeypatch, capsys):
+    def stop(problem):  # the options are what is checked: no need to solve
+        raise KeyboardInterrupt
+
+    calls = _spy_solve(monkeypatch, stop)
+    rc, _, _ = _cli(["solve", MAZE, "--threads", "3", "--quiet"], capsys)
+    assert rc == 130 and calls[0]["options"].workers == 3 and calls[0]["options"].threads == 3
+
+
 def _spy_solve(monkeypatch, behaviour=None):
     """Replace chddp_opt.solve; record its arguments; behaviour(problem) raises or returns."""
     calls = []
