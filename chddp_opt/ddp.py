@@ -25,12 +25,12 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from functools import cached_property
 
 import numba as nb
 import numpy as np
 
 from .models import OCP, OCPData, knot_diff, terminal_diff
+from .threads import lazy
 
 # ----------------------------------------------------------------------------------------------
 # numba kernels
@@ -599,7 +599,7 @@ class DDPResult:
     _gains_fn: Callable | None = field(repr=False, default=None)
     _terms_fn: Callable | None = field(repr=False, default=None)
 
-    @cached_property
+    @lazy
     def _gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         return self._gains_fn() if self._gains_fn is not None else None
 
@@ -618,7 +618,7 @@ class DDPResult:
         g = self._gains
         return None if g is None else g[2]
 
-    @cached_property
+    @lazy
     def cost_terms(self) -> dict:
         return self._terms_fn() if self._terms_fn is not None else {}
 

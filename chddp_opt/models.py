@@ -51,16 +51,25 @@ _BUILD_LOCK = threading.RLock()
 
 
 def model_cache(fn: Callable) -> Callable:
-    """``functools.lru_cache`` for model builders, under one lock: CasADi's symbolic layer is not
-    thread-safe, and the pipeline solves on several threads (each model is still built once)."""
-    cached = functools.lru_cache(maxsize=32)(fn)
+    """Memoise a model builder (its arguments hash by value). A model is built once, under one
+    lock, on the thread that runs the solve's threads (:func:`chddp_opt.threads.on_caller`):
+    CasADi's symbolic layer is not thread-safe, and a worker must not hold the lock while that
+    thread compiles for it. Hits are read without either."""
+    cache: dict = {}
+
+    def locked(key, args, kwargs):
+        with _BUILD_LOCK:
+            if key not in cache:
+                cache[key] = fn(*args, **kwargs)
+            return cache[key]
 
     @functools.wraps(fn)
     def build(*args, **kwargs):
-        with _BUILD_LOCK:
-            return cached(*args, **kwargs)
+        key = (args, tuple(sorted(kwargs.items())))
+        hit = cache.get(key)
+        return hit if hit is not None else on_caller(lambda: locked(key, args, kwargs))
 
-    build.cache_info, build.cache_clear = cached.cache_info, cached.cache_clear
+    build.cache_clear = cache.clear
     return build
 
 

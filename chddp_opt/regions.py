@@ -24,7 +24,6 @@ import os
 import tempfile
 import time
 from dataclasses import dataclass, replace
-from functools import cached_property
 from pathlib import Path
 
 import numpy as np
@@ -33,6 +32,7 @@ from shapely import Polygon
 from shapely.ops import unary_union
 
 from .environment import Environment, place_footprint
+from .threads import lazy
 
 __all__ = [
     "RegionSet",
@@ -96,7 +96,7 @@ class RegionSet:
     def polygons(self) -> list[Polygon]:
         return [self.polygon(i) for i in range(len(self))]
 
-    @cached_property
+    @lazy
     def _stacked(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         sizes = np.array([len(bb) for bb in self.b], dtype=int)
         starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(int)

@@ -18,7 +18,39 @@ import threading
 from collections import deque
 from collections.abc import Callable
 
-__all__ = ["Cancelled", "on_caller", "run_all"]
+__all__ = ["Cancelled", "lazy", "on_caller", "run_all"]
+
+
+class lazy:  # noqa: N801 - used like functools.cached_property
+    """``functools.cached_property`` without Python 3.11's lock, which is one per property for
+    every instance: a worker computing one instance's value (and waiting for the calling thread
+    to compile something) would block the calling thread reading another instance's, a
+    deadlock. Here two threads may both compute a value (pure: the same value); ``lock``: hold
+    this lock while computing (for values built with CasADi's symbolic layer, which is not
+    thread-safe)."""
+
+    def __init__(self, fn: Callable | None = None, *, lock=None):
+        self.fn, self.lock, self.name = fn, lock, getattr(fn, "__name__", None)
+        self.__doc__ = getattr(fn, "__doc__", None)
+
+    def __call__(self, fn: Callable) -> "lazy":  # @lazy(lock=...)
+        return lazy(fn, lock=self.lock)
+
+    def __set_name__(self, owner, name: str) -> None:
+        self.name = name
+
+    def __get__(self, obj, owner=None):
+        if obj is None:
+            return self
+        if self.lock is None:
+            value = self.fn(obj)
+        else:
+            with self.lock:
+                if self.name in obj.__dict__:
+                    return obj.__dict__[self.name]
+                value = self.fn(obj)
+        obj.__dict__[self.name] = value
+        return value
 
 
 class Cancelled(Exception):

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chddp_opt.threads import Cancelled, on_caller, run_all
+from chddp_opt.threads import Cancelled, lazy, on_caller, run_all
 
 
 def test_results_in_order_and_equal_to_sequential():
@@ -77,6 +77,52 @@ def test_an_interrupted_caller_cancels_waiting_workers_and_reraises():
     assert "cancelled" in outcome
     assert outcome.count("finished") <= 2  # the queued jobs were not started
     assert time.perf_counter() - t < 5
+
+
+def _within(seconds: float, fn):
+    """fn() on a helper thread (it is the pool's calling thread there); its result, or fail when
+    it is still running after ``seconds`` (a deadlock)."""
+    out = []
+    t = threading.Thread(target=lambda: out.append(fn()), daemon=True)
+    t.start()
+    t.join(seconds)
+    assert not t.is_alive(), "deadlock"
+    return out[0]
+
+
+def test_a_worker_waiting_on_the_caller_inside_a_lazy_value_does_not_block_it():
+    """Python 3.11's cached_property holds one lock per property for all instances: a worker
+    computing one instance's value while it waits for the calling thread (to compile a model)
+    blocked the calling thread reading another instance's (the pipeline hung on a cold cache)."""
+    class Thing:
+        @lazy
+        def value(self):
+            time.sleep(0.05)
+            return on_caller(lambda: 1)
+
+    a, b = Thing(), Thing()
+    assert _within(10, lambda: run_all([lambda: a.value, lambda: b.value], 2)) == [1, 1]
+    assert a.value == 1 and "value" in a.__dict__  # cached on the instance
+
+
+def test_models_are_built_on_the_calling_thread():
+    from chddp_opt.models import model_cache
+
+    built = []
+
+    @model_cache
+    def build(k):
+        built.append(threading.get_ident())
+        return [k]
+
+    def job(k):
+        time.sleep(0.05)
+        return build(k)
+
+    caller = []
+    out = _within(10, lambda: (caller.append(threading.get_ident()), run_all([lambda: job(1), lambda: job(2)], 2))[1])
+    assert out == [[1], [2]] and set(built) == set(caller)
+    assert build(1) is build(1)  # memoised
 
 
 def test_pipeline_threads_give_the_same_result(tmp_path):

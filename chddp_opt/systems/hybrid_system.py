@@ -5,10 +5,11 @@ from __future__ import annotations
 import hashlib
 import threading
 from collections.abc import Sequence
-from functools import cached_property
 
 import casadi as ca
 import numpy as np
+
+from ..threads import lazy
 
 _LOCK = threading.RLock()
 
@@ -117,12 +118,12 @@ class HybridSystem:
         """Relaxed dynamics ``sum_a p_a F_a(x, u)`` (linear in p)."""
         return sum(p[a] * self.discrete(x, u, a) for a in range(self.n_modes))
 
-    @cached_property
+    @lazy(lock=_LOCK)
     def _step_fn(self) -> ca.Function:
         p = ca.SX.sym("p", self.n_modes)
         return ca.Function("step", [self._x, self._u, p], [self.relaxed(self._x, self._u, p)])
 
-    @cached_property
+    @lazy(lock=_LOCK)
     def _all_steps_fn(self) -> ca.Function:
         return ca.Function("all_steps", [self._x, self._u], [ca.vertcat(*self._steps)])
 
@@ -194,7 +195,7 @@ class HybridSystem:
         """Radius of the smallest origin-centred circle holding the footprint (0 for a point)."""
         return 0.0 if self.footprint is None else float(np.max(np.linalg.norm(self.footprint, axis=1)))
 
-    @cached_property
+    @lazy(lock=_LOCK)
     def key(self) -> str:
         """Value key: equal for two systems with the same dynamics, bounds, footprint and dt."""
         h = hashlib.sha256(self.name.encode())
