@@ -2,10 +2,10 @@
 
 :func:`run_all` runs zero-argument jobs on a few threads (the DDP kernels release the GIL) and
 returns their results in order. Calls nest: a job may call :func:`run_all` again, and its jobs
-join the same pool. A thread waiting for its jobs runs them itself, or another waiting job, so
-nesting never deadlocks and no thread idles while work is queued. The thread that made the
-outermost call is one of the workers; while waiting, it also serves the requests other workers
-hand it with :func:`on_caller`: compiling a model (the compiler must be a child process that
+join the same pool. A worker waiting for its jobs runs them itself, or other queued ones, so
+nesting never deadlocks and no worker idles while work is queued. The thread that made the
+outermost call runs no job: it waits, serving at once the requests workers hand it with
+:func:`on_caller`: building and compiling a model (the compiler must be a child process that
 the thread receiving Ctrl-C or SIGTERM can stop and clean up after; Python delivers signals to
 the main thread only). When that thread is interrupted, queued jobs are dropped, workers that
 ask it for something get :class:`Cancelled`, the running jobs end (each within one stage run)
@@ -111,8 +111,8 @@ class _Pool:
             self.run(item)
 
     def wait(self, batch: _Batch, caller: bool) -> None:
-        """Until batch is done: run its queued jobs, then any others; the caller also serves
-        requests."""
+        """Until batch is done. A worker runs the batch's queued jobs, then any others; the
+        calling thread runs none (it stays free to serve requests at once)."""
         while True:
             with self.cond:
                 while True:
@@ -122,7 +122,7 @@ class _Pool:
                     request = None
                     if batch.left == 0:
                         return
-                    item = self.take(batch)
+                    item = None if caller else self.take(batch)
                     if item is not None:
                         break
                     self.cond.wait()
@@ -163,9 +163,9 @@ def on_caller(fn: Callable):
 
 
 def run_all(jobs: list[Callable], workers: int) -> list:
-    """[job() for job in jobs], computed on up to ``workers`` threads in all (the caller
-    included; inside a pool, on that pool's threads). The first exception by job order is
-    raised once every job has ended."""
+    """[job() for job in jobs], computed on ``workers`` threads (inside a pool, on that pool's
+    threads; the calling thread waits, serving :func:`on_caller`). The first exception by job
+    order is raised once every job has ended."""
     jobs = list(jobs)
     pool = getattr(_local, "pool", None)
     if pool is None and (int(workers) <= 1 or len(jobs) <= 1):
@@ -182,7 +182,7 @@ def run_all(jobs: list[Callable], workers: int) -> list:
     pool = _Pool()
     pool.queue.extend((batch, i) for i in range(len(jobs)))
     threads = [threading.Thread(target=pool.worker, name=f"chddp-worker-{k}", daemon=True)
-               for k in range(int(workers) - 1)]
+               for k in range(min(int(workers), len(jobs)))]
     _local.pool, _local.caller = pool, True
     try:
         for t in threads:
