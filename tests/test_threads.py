@@ -135,3 +135,22 @@ def test_pipeline_threads_give_the_same_result(tmp_path):
     np.testing.assert_array_equal(one.us, two.us)
     np.testing.assert_array_equal(one.modes, two.modes)
     assert [c.cost for c in one.candidates] == [c.cost for c in two.candidates]
+
+
+def test_a_first_solve_on_threads_with_an_empty_compile_cache_ends(tmp_path):
+    """Every model is built and compiled during the solve, while the other thread waits on the
+    calling thread: the path that hung before (a deadlock shows as the timeout)."""
+    import os
+    import subprocess
+    import sys
+
+    root = Path(__file__).resolve().parents[1]
+    code = ("import chddp_opt.pipeline as pl; from chddp_opt.problem import load_problem; "
+            f"r = pl.solve(load_problem({str(root / 'problems' / 'dubins_parking.yaml')!r}), "
+            "pl.SolveOptions(workers=2)); print(r.status.value, repr(r.cost))")
+    env = {**os.environ, "CHDDP_CACHE": str(tmp_path / "cache")}
+    env.pop("CHDDP_NO_COMPILE", None)
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.split()[0] == "solved"
+    assert list((tmp_path / "cache").rglob("*.so")), "nothing was compiled: the test did not test the cold path"
