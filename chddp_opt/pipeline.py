@@ -4,13 +4,14 @@
             -> IRIS free-space regions (:mod:`chddp_opt.regions`)
             -> horizon, when the problem gives none (:func:`search_horizon`)
             -> per seed: stage 1 from several starts (:func:`stage1_portfolio`), stage 2 on the
-               best few mode sequences (:func:`solve_plans`, :mod:`chddp_opt.stage2`)
+               best few mode sequences (:func:`stage2_plans`, :mod:`chddp_opt.stage2`)
             -> a search over the mode sequence of the best plan (:func:`merge_search`)
             -> the plan with the lowest objective plus switching cost; all plans kept
 
 What is explored does not depend on the switch cost; only the final choice weighs it, so a
 larger switch cost never gives more switches. Every plan is solved from the same immutable
-:class:`Context`, so it does not depend on which plans ran before it.
+:class:`Context`, so it does not depend on which plans ran before it; that is also what lets the
+independent runs go on threads (``SolveOptions.workers``) with the same result for any number.
 """
 
 from __future__ import annotations
@@ -36,8 +37,8 @@ from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
 from .systems import HybridSystem
 
 __all__ = ["SolveOptions", "HorizonOptions", "Candidate", "Context", "solve", "solve_candidate",
-           "solve_candidate_fixed_modes", "solve_plans", "solve_from_trajectory", "choose_horizon", "failure_result",
-           "seed_paths", "free_space_regions"]
+           "solve_candidate_fixed_modes", "solve_plans", "stage2_plans", "solve_from_trajectory", "choose_horizon",
+           "failure_result", "seed_paths", "free_space_regions"]
 
 
 @dataclass(frozen=True)
@@ -111,11 +112,12 @@ class SolveOptions:
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
-        workers: threads for the independent stage runs (the stage-1 portfolio, the stage-2 runs
-            of its mode sequences, the other seeds); None: ``$CHDDP_THREADS``, else
+        workers: threads for the independent stage runs (the horizon search, the stage-1
+            portfolio, the stage-2 runs of its mode sequences, the other seeds beside the
+            shortest seed's stage 2; :mod:`chddp_opt.threads`); None: ``$CHDDP_THREADS``, else
             min(2, CPU count) (batch runs set 1 in their worker processes); 1: one after the
             other. The result does not depend on it (each run is pure in its arguments and
-            results are taken in the sequential order; only a time limit can cut at a
+            results are taken in the one-by-one order; only a time limit can cut at a
             different run).
         time_limit: seconds (None: none). No stage run starts after it (a DDP solve that runs
             on ends normally, about a second at most on the shipped problems); the best valid
