@@ -378,11 +378,16 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
         return solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
                             p_init=p0, deadline=ctx.deadline)
 
-    results = run_all(ctx, [lambda i=i, w=w, s=s: run(i, w, s) for i, (w, s) in enumerate(starts)])
+    # the first (plain) run first, then the others from the last: the long runs (the larger
+    # switching weight, single-mode starts) come last in the list, and started early they do
+    # not leave one thread finishing alone (the order of the results is the list's)
+    order = [0] + list(range(len(starts) - 1, 0, -1))
+    done = run_all(ctx, [lambda i=i: run(i, *starts[i]) for i in order])
+    results = [done[order.index(i)] for i in range(len(starts))]
     entries: list[Stage1Entry] = []
     for (w, start), s1 in zip(starts, results):
         if s1 is None:
-            break  # the time limit: no run after this one started
+            continue  # the time limit: not started
         if work is not None and s1 is not (known or {}).get((w, start)):
             work["stage1"] = work.get("stage1", 0.0) + s1.seconds
         if any(np.array_equal(s1.modes, e.result.modes) for e in entries):
