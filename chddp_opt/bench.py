@@ -165,7 +165,7 @@ def kernel_sizes(systems=None) -> list[tuple[int, int]]:
     from .systems import available_systems
 
     sizes = set()
-    for name in systems or available_systems():
+    for name in available_systems() if systems is None else systems:
         s = make_system(name)
         sizes.add((s.n, s.m))
         if s.n_modes > 1:

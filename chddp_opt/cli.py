@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Iterator
 
 from . import METHODS
-from . import files
+from .files import new_file_mode, write_json_atomic
 
 EXIT_SOLVED, EXIT_NO_SOLUTION, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 EXIT_SIGINT, EXIT_SIGTERM = 130, 143
@@ -337,18 +337,6 @@ def _signals() -> Iterator[None]:
 # writing results
 # --------------------------------------------------------------------------------------------
 
-def _new_file_mode() -> int:
-    """Permissions of every file a run writes: 0644 less the umask (0644 under umask 022)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o644 & ~mask
-
-
-def write_json_atomic(path: Path, data: dict) -> None:
-    """Write JSON so that a reader sees the old file or the whole new one, never half of it."""
-    files.write_json_atomic(path, data, _new_file_mode())
-
-
 def _check_out(out: Path, args) -> str | None:
     """Why --out cannot take this run's files, or None (checked before solving)."""
     if out.exists() and not out.is_dir():
@@ -368,7 +356,7 @@ def _check_out(out: Path, args) -> str | None:
 
 def _write_outputs(out: Path, problem, result, args) -> None:
     """Figures, then result.json, each complete or absent; raises _BadOutput on an OSError."""
-    mode = _new_file_mode()
+    mode = new_file_mode()
     try:
         out.mkdir(parents=True, exist_ok=True)
         _sweep_staging(out)
@@ -563,8 +551,9 @@ def _bench(args) -> int:
              f"{'1 thread':>8} {'speedup':>7}  success")
         for r in rows:
             _out(f"{r['problem']:<20} {r['median_total_s']:>7.2f} {r['regions_s']:>8.2f} {r['seed_s']:>7.3f} "
-                 f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f} {r['one_thread_median_s']:>8.2f} "
-                 f"{r['thread_speedup']:>7.2f}  {r['success'] and r['same_result']}")
+                 f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f} "
+                 f"{r.get('one_thread_median_s', math.nan):>8.2f} {r.get('thread_speedup', math.nan):>7.2f}  "
+                 f"{r['success'] and r.get('same_result', True)}")
     return EXIT_SOLVED
 
 

@@ -336,7 +336,7 @@ def compile_functions(fs: Sequence[ca.Function], name: str | None = None) -> lis
         _warn_once("damaged", f"chddp_opt: damaged compiled library {lib.name} in {home}; rebuilding it")
     # the thread that runs a pool of solves builds (threads.on_caller): a signal reaches it, and
     # it stops the compiler and removes the build folder
-    gs = on_caller(lambda: _build_anywhere(fs, home, lib_name, cc))
+    gs = on_caller(lambda: _loaded.get(key) or _build_anywhere(fs, home, lib_name, cc))
     _loaded[key] = gs
     return list(gs)
 

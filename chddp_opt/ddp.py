@@ -77,8 +77,8 @@ def _dims(n: int, m: int) -> tuple[tuple, tuple]:
     runs about 3x faster than with run-time sizes, 0.18 against 0.57 us per knot on the
     unicycle; with n alone constant 0.35). Each (n, m) is compiled once per machine (3-4 s) and
     kept in numba's on-disk cache; :func:`warm_up` compiles a list ahead of time. The
-    active-set QP, which runs only at knots with a bound or the simplex in play, keeps run-time
-    sizes and is compiled once for all."""
+    active-set QP, which runs only at knots with a bound or the simplex in play, gets the same
+    sizes (its loops over the free set keep run-time lengths)."""
     return (0,) * n, (0,) * m
 
 

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["jsonable", "write_text_atomic", "write_json_atomic"]
+__all__ = ["jsonable", "new_file_mode", "write_text_atomic", "write_json_atomic"]
 
 
 def jsonable(v: Any) -> Any:
@@ -37,10 +37,19 @@ def jsonable(v: Any) -> Any:
     return v
 
 
-def write_text_atomic(path: str | os.PathLike, text: str, mode: int = 0o644) -> None:
+def new_file_mode() -> int:
+    """Permissions of a new file as ``open`` would give it: 0644 less the umask (0644 under
+    umask 022)."""
+    mask = os.umask(0)
+    os.umask(mask)
+    return 0o644 & ~mask
+
+
+def write_text_atomic(path: str | os.PathLike, text: str, mode: int | None = None) -> None:
     """Write ``text`` so that a reader sees the old file or the whole new one, never half of it
     (a temporary file in the same folder, renamed over ``path``); ``mode``: its permissions
-    (mkstemp creates 0600, and these files are meant to be shared)."""
+    (default :func:`new_file_mode`; mkstemp alone would create 0600)."""
+    mode = new_file_mode() if mode is None else mode
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
@@ -55,7 +64,7 @@ def write_text_atomic(path: str | os.PathLike, text: str, mode: int = 0o644) -> 
         raise
 
 
-def write_json_atomic(path: str | os.PathLike, data: Any, mode: int = 0o644) -> None:
+def write_json_atomic(path: str | os.PathLike, data: Any, mode: int | None = None) -> None:
     """:func:`write_text_atomic` of ``data`` as indented JSON (NaN refused: pass
     :func:`jsonable` data where a value may be missing)."""
     write_text_atomic(path, json.dumps(data, indent=1, allow_nan=False), mode)

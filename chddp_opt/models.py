@@ -44,23 +44,22 @@ from numba import types
 from numba.extending import intrinsic
 
 from .compiled import compile_functions, library_of
-from .threads import on_caller
-
-
-_BUILD_LOCK = threading.RLock()
+from .threads import SYMBOLIC_LOCK, on_caller
 
 
 def model_cache(fn: Callable) -> Callable:
     """Memoise a model builder (its arguments hash by value). A model is built once, under one
     lock, on the thread that runs the solve's threads (:func:`chddp_opt.threads.on_caller`):
     CasADi's symbolic layer is not thread-safe, and a worker must not hold the lock while that
-    thread compiles for it. Hits are read without either."""
+    thread compiles for it. Hits are read without either. The 64 newest models are kept."""
     cache: dict = {}
 
     def locked(key, args, kwargs):
-        with _BUILD_LOCK:
+        with SYMBOLIC_LOCK:
             if key not in cache:
                 cache[key] = fn(*args, **kwargs)
+                while len(cache) > 64:
+                    cache.pop(next(iter(cache)))
             return cache[key]
 
     @functools.wraps(fn)
@@ -378,12 +377,10 @@ class KnotModel:
 
     def _mapped(self, kind: str, T: int) -> ca.Function:
         key = (kind, T)
-        with self._lock:
+        fn = self.step if kind == "rollout" else getattr(self, kind)  # compiled (on_caller) before any lock
+        with SYMBOLIC_LOCK:
             if key not in self._maps:
-                if kind == "rollout":
-                    self._maps[key] = self.step.mapaccum(T)
-                else:
-                    self._maps[key] = getattr(self, kind).map(T)
+                self._maps[key] = fn.mapaccum(T) if kind == "rollout" else fn.map(T)
             return self._maps[key]
 
     def diff_map(self, T: int) -> ca.Function:

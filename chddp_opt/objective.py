@@ -14,13 +14,12 @@ errors are wrapped. Term names: ``control`` and ``goal``.
 from __future__ import annotations
 
 from dataclasses import dataclass
-from functools import lru_cache
 
 import casadi as ca
 import numpy as np
 
 from .costs import pseudo_huber, state_error
-from .models import OCP, KnotModel, build_model
+from .models import OCP, KnotModel, build_model, model_cache
 from .systems import HybridSystem
 
 
@@ -55,7 +54,7 @@ def goal_cost(system: HybridSystem, x: ca.SX, goal: ca.SX, tol: ca.SX, weight: f
     return weight * ca.sum1(pseudo_huber(e, 1.0))
 
 
-@lru_cache(maxsize=32)
+@model_cache
 def fixed_mode_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeights()) -> KnotModel:
     """Knot model of the original objective with the mode given per knot as a one-hot parameter."""
     n, m, na = system.n, system.m, system.n_modes

@@ -37,7 +37,6 @@ import os
 import re
 import reprlib
 import stat
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping, Sequence
@@ -47,6 +46,8 @@ import yaml
 from shapely.geometry import Point, Polygon, box
 from shapely.ops import unary_union
 from shapely.validation import explain_validity
+
+from .files import write_text_atomic
 
 __all__ = ["ProblemError", "Problem", "load_problem", "parse_problem", "save_problem",
            "random_problem", "default_goal_tolerance", "ALLOWED_KEYS", "REQUIRED_KEYS", "LIMITS"]
@@ -779,15 +780,7 @@ def save_problem(problem: Problem, path: str | os.PathLike) -> None:
         if d[key] is None:
             del d[key]
     text = yaml.safe_dump(d, sort_keys=False, default_flow_style=None)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    write_text_atomic(path, text, mode=0o600)  # the permissions it has always had
 
 
 # --------------------------------------------------------------------------------------------

@@ -65,12 +65,12 @@ Design choices:
   killed and is recorded as ``timeout``; the sweep goes on. ``workers=1`` runs the jobs in this
   process (no hard timeout there; systems registered at run time only exist in this process).
 * **Dask** (``scheduler``: an address, or a ``distributed.Client``): one task per job, keyed by the
-  job key; a :class:`WarmWorker` plugin warms every worker (also restarted ones) once. A worker that
+  job key; the plugin that :func:`WarmWorker` makes warms every worker (also restarted ones) once. A worker that
   dies mid-job has the job rescheduled by the scheduler (``distributed.scheduler.allowed-failures``
   times), then it is recorded as ``error``. The plugin also stops the worker's sampling profiler
-  (it breaks OMPL's bindings, see :class:`WarmWorker`). Dask cannot stop a running task, so the hard
+  (it breaks OMPL's bindings, see :func:`WarmWorker`) and sets ``CHDDP_THREADS=1``. Dask cannot stop a running task, so the hard
   ``timeout`` does not apply there; ``time_limit`` does (every method honours it). Start workers
-  with one thread each (``dask worker ADDRESS --nthreads 1``): the solvers are single-threaded.
+  with one thread each (``dask worker ADDRESS --nthreads 1``): the jobs keep the cores busy.
 * **Compiled code once per worker**: compiled models are cached in memory per process and on disk
   per machine (:mod:`chddp_opt.compiled`: process-safe). Before the local workers start, this
   process builds the models of every system variant of the sweep (compiling each at most once, to
@@ -652,6 +652,7 @@ def WarmWorker(variants: Sequence[tuple[str, dict, float]]):
                 pc = getattr(worker, "periodic_callbacks", {}).get(name)
                 if pc is not None:
                     pc.stop()
+            os.environ["CHDDP_THREADS"] = "1"  # the worker's threads share the cores already
             warm_worker(self.variants)
 
     return _WarmWorker(variants)

@@ -18,7 +18,7 @@ import threading
 from collections import deque
 from collections.abc import Callable
 
-__all__ = ["Cancelled", "lazy", "on_caller", "run_all"]
+__all__ = ["Cancelled", "SYMBOLIC_LOCK", "lazy", "on_caller", "run_all"]
 
 
 class lazy:  # noqa: N801 - used like functools.cached_property
@@ -58,6 +58,10 @@ class Cancelled(Exception):
 
 
 _local = threading.local()  # .pool: the _Pool a thread works for
+
+#: held while building CasADi expressions or functions (its symbolic layer is not thread-safe):
+#: models, a system's mapped functions
+SYMBOLIC_LOCK = threading.RLock()
 
 
 class _Batch:
@@ -191,13 +195,17 @@ def run_all(jobs: list[Callable], workers: int) -> list:
     except BaseException:
         with pool.cond:
             pool.cancelled = True
+            for batch_i, i in pool.queue:  # dropped jobs end as Cancelled, so that a worker
+                batch_i.errors[i] = Cancelled()  # waiting on a nested batch returns
+                batch_i.left -= 1
             pool.queue.clear()
             requests = list(pool.requests)
             pool.requests.clear()
-        for fn, done, box in requests:
+            pool.cond.notify_all()
+        for fn, done, box in requests:  # later ones are refused by on_caller (cancelled)
             box["error"] = Cancelled()
             done.set()
-        _close(pool, threads, cancel=True)
+        _close(pool, threads)
         raise
     finally:
         _local.pool, _local.caller = None, False
@@ -205,21 +213,13 @@ def run_all(jobs: list[Callable], workers: int) -> list:
     return _results(batch)
 
 
-def _close(pool: _Pool, threads: list, cancel: bool = False) -> None:
-    """Stop the workers once the queue is empty (after a cancel, requests arriving while they
-    finish their jobs are refused)."""
+def _close(pool: _Pool, threads: list) -> None:
+    """Stop the workers once the queue is empty."""
     with pool.cond:
         pool.closed = True
         pool.cond.notify_all()
     for t in threads:
-        while t.is_alive():
-            t.join(0.05)
-            if cancel:
-                with pool.cond:
-                    for fn, done, box in pool.requests:
-                        box["error"] = Cancelled()
-                        done.set()
-                    pool.requests.clear()
+        t.join()
 
 
 def _results(batch: _Batch) -> list:

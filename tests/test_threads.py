@@ -105,6 +105,28 @@ def test_a_worker_waiting_on_the_caller_inside_a_lazy_value_does_not_block_it():
     assert a.value == 1 and "value" in a.__dict__  # cached on the instance
 
 
+def test_an_interruption_with_nested_jobs_queued_ends():
+    """Jobs of a nested batch dropped by the interruption count as ended: the worker waiting on
+    that batch returns (before, it waited for them for ever)."""
+    def interrupted():
+        raise KeyboardInterrupt
+
+    def asks():
+        time.sleep(0.05)  # the other worker has queued its nested jobs by then
+        on_caller(interrupted)
+
+    def outer():
+        return run_all([lambda: time.sleep(0.05) for _ in range(8)], 2)
+
+    def go():
+        try:
+            run_all([asks, outer, outer], 2)
+        except KeyboardInterrupt:
+            return "interrupted"
+
+    assert _within(10, go) == "interrupted"
+
+
 def test_models_are_built_on_the_calling_thread():
     from chddp_opt.models import model_cache
 

@@ -3,15 +3,12 @@
 from __future__ import annotations
 
 import hashlib
-import threading
 from collections.abc import Sequence
 
 import casadi as ca
 import numpy as np
 
-from ..threads import lazy
-
-_LOCK = threading.RLock()
+from ..threads import SYMBOLIC_LOCK as _LOCK, lazy
 
 
 def rk4(f: ca.Function, x: ca.SX, u: ca.SX, dt: float) -> ca.SX:
