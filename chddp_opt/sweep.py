@@ -670,19 +670,24 @@ def read_table(path: str | os.PathLike, csv: bool | None = None) -> list[dict]:
     """The rows of a sweep table (parquet, or CSV for a ``.csv`` name or ``csv=True``); [] when the
     file does not exist. Raises SweepError when it is not a readable table."""
     path = Path(path)
-    if not path.exists():
+    try:  # one open file: a sweep replacing the table meanwhile cannot mix two versions
+        f = open(path, "rb")
+    except FileNotFoundError:
         return []
+    except OSError as e:
+        raise SweepError("out", f"{path}: cannot read ({e.strerror})") from None
     try:
-        if _is_csv(path, csv):
-            import pyarrow as pa
-            import pyarrow.csv as pcsv
+        with f:
+            if _is_csv(path, csv):
+                import pyarrow as pa
+                import pyarrow.csv as pcsv
 
-            table = pcsv.read_csv(path, convert_options=pcsv.ConvertOptions(
-                column_types={c: pa.string() for c in _STRING_COLUMNS}, strings_can_be_null=False))
-        else:
-            import pyarrow.parquet as pq
+                table = pcsv.read_csv(f, convert_options=pcsv.ConvertOptions(
+                    column_types={c: pa.string() for c in _STRING_COLUMNS}, strings_can_be_null=False))
+            else:
+                import pyarrow.parquet as pq
 
-            table = pq.read_table(path)
+                table = pq.read_table(f)
     except Exception as e:
         why = f"{type(e).__name__}: {str(e).splitlines()[0][:120] if str(e) else ''}"
         raise SweepError("out", f"{path} is not a sweep table ({why})") from None

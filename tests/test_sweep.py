@@ -225,6 +225,39 @@ def test_killed_sweep_keeps_its_rows_and_rerun_skips_them(folder):
     assert len(final) == 30 and all(final[r["key"]] == r for r in _nan_safe(kept))
 
 
+@pytest.mark.parametrize("csv", [False, True], ids=["parquet", "csv"])
+def test_a_table_read_while_a_sweep_rewrites_it_is_one_whole_version(folder, csv):
+    # a reader that looked the file up twice (size, then contents) read the footer of one version
+    # at the offset of another while the sweep renamed a new table over it
+    out = folder / ("race.csv" if csv else "race.parquet")
+    rows = lambda n: [dict(key=f"k{i}", sweep="race", problem="p", path="p.yaml", method="chddp", seed=i,
+                           success=True, cost=float(i)) for i in range(n)]
+    sw.write_table(out, rows(1), {}, csv)
+    stop, seen, errors = threading.Event(), set(), []
+
+    def rewrite():
+        n = 1
+        while not stop.is_set():
+            n += 5
+            sw.write_table(out, rows(n), {}, csv)
+
+    writer = threading.Thread(target=rewrite)
+    writer.start()
+    try:
+        for _ in range(150):
+            try:
+                got = sw.read_table(out, csv)
+            except sw.SweepError as e:
+                errors.append(str(e))
+                continue
+            assert [r["key"] for r in got] == [f"k{i}" for i in range(len(got))]
+            seen.add(len(got))
+    finally:
+        stop.set()
+        writer.join()
+    assert not errors and len(seen) > 1  # it did read while the table changed
+
+
 # ------------------------------------------------------------------------------- bad input
 
 def _cli(argv: list[str], capsys) -> tuple[int, str]:
