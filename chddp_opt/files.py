@@ -13,7 +13,13 @@ from typing import Any
 
 import numpy as np
 
-__all__ = ["jsonable", "new_file_mode", "write_text_atomic", "write_json_atomic"]
+__all__ = ["jsonable", "number", "new_file_mode", "write_text_atomic", "write_json_atomic"]
+
+
+def number(v) -> float | None:
+    """``v`` as a JSON number: a float, or None for NaN and infinities (JSON has no such numbers)."""
+    v = float(v)
+    return v if math.isfinite(v) else None
 
 
 def jsonable(v: Any) -> Any:
@@ -32,8 +38,7 @@ def jsonable(v: Any) -> Any:
     if isinstance(v, np.integer):
         return int(v)
     if isinstance(v, (float, np.floating)):
-        v = float(v)
-        return v if math.isfinite(v) else None
+        return number(v)
     return v
 
 

@@ -26,11 +26,12 @@ import numpy as np
 from . import threads
 from .environment import Environment
 from .evaluation import Score, mode_switches, score, switch_matrix, switching
+from .files import number
 from .objective import ObjectiveWeights, evaluate
 from .paths import densify
 from .problem import Problem
 from .regions import RegionSet, compute_regions
-from .result import Result, SolveStatus, StageRecord, StageStatus
+from .result import Result, SolveStatus, StageRecord, StageStatus, scored_result
 from .seeds import SeedPath, homotopy_paths, rrt_path, seed_from_points
 from .stage1 import Stage1Options, Stage1Result, reference_states, solve_stage1, track
 from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
@@ -253,16 +254,12 @@ class Candidate:
     def to_json(self) -> dict:
         return dict(signature=list(self.seed_path.signature), source=self.seed_path.source,
                     seed_length=round(self.seed_path.length, 4), horizon=self.horizon,
-                    cost=_num(self.cost), success=self.success,
+                    cost=number(self.cost), success=self.success,
                     collision_free=self.collision.collision_free, reached_goal=self.reached_goal,
                     mode_switches=mode_switches(self.modes), origin=self.origin, note=self.note,
                     start=list(self.start),
                     stages={k: r.to_json() for k, r in self.stages().items()})
 
-
-def _num(v):
-    v = float(v)
-    return v if math.isfinite(v) else None
 
 
 def run_all(ctx: Context, jobs: list) -> list:
@@ -791,12 +788,9 @@ def _result(problem: Problem, system: HybridSystem, method: str, seed: int, cand
     else:
         status = SolveStatus.GOAL_NOT_REACHED
         reason = f"goal error {np.round(best.goal_error, 3).tolist()} above tolerance"
-    return Result(problem=problem.name, method=method, seed=seed, status=status, cost=best.cost,
-                  cost_terms=best.cost_terms, reached_goal=best.reached_goal, goal_error=best.goal_error,
-                  collision_free=best.collision.collision_free, min_clearance=best.collision.min_clearance,
-                  horizon=len(best.us), dt=system.dt, timings=timings, xs=best.xs, us=best.us,
-                  modes=best.modes, stages={**(extra_stages or {}), **best.stages()}, K=best.K, reason=reason,
-                  candidates=tuple(candidates), regions=best.regions, seed_paths=tuple(seeds))
+    return scored_result(problem.name, method, seed, best, best.us, best.modes, system.dt, status, reason,
+                         timings=timings, stages={**(extra_stages or {}), **best.stages()}, K=best.K,
+                         candidates=tuple(candidates), regions=best.regions, seed_paths=tuple(seeds))
 
 
 def failure_result(problem: Problem, system: HybridSystem, method: str, seed: int, timings: dict,

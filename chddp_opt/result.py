@@ -9,7 +9,6 @@ is visible in the result instead of hidden.
 from __future__ import annotations
 
 import enum
-import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -17,7 +16,7 @@ import numpy as np
 
 from .ddp import Status as DDPStatus
 from .evaluation import mode_switches, shortest_segment
-from .files import jsonable
+from .files import jsonable, number
 
 __all__ = ["SolveStatus", "StageStatus", "StageRecord", "Result"]
 
@@ -124,10 +123,10 @@ class Result:
 
     def to_json(self) -> dict:
         out = dict(problem=self.problem, method=self.method, seed=self.seed, status=self.status.value,
-                   success=self.success, cost=_num(self.cost),
-                   cost_terms={k: _num(v) for k, v in self.cost_terms.items()},
-                   reached_goal=self.reached_goal, goal_error=[_num(v) for v in self.goal_error],
-                   collision_free=self.collision_free, min_clearance=_num(self.min_clearance),
+                   success=self.success, cost=number(self.cost),
+                   cost_terms={k: number(v) for k, v in self.cost_terms.items()},
+                   reached_goal=self.reached_goal, goal_error=[number(v) for v in self.goal_error],
+                   collision_free=self.collision_free, min_clearance=number(self.min_clearance),
                    mode_switches=self.mode_switches, shortest_segment=self.shortest_segment,
                    horizon=self.horizon, dt=self.dt,
                    stages={k: r.to_json() for k, r in self.stages.items()},
@@ -161,9 +160,12 @@ class Result:
         return "\n".join(lines)
 
 
-def _num(v) -> float | None:
-    """JSON number, or None for NaN/inf (JSON has no such numbers)."""
-    v = float(v)
-    return v if math.isfinite(v) else None
-
-
+def scored_result(problem: str, method: str, seed: int, verdict, us: np.ndarray, modes: np.ndarray, dt: float,
+                  status: SolveStatus, reason: str, **rest) -> Result:
+    """A Result whose cost, goal error and collision verdict are ``verdict``'s: an
+    :class:`~chddp_opt.evaluation.Score` (or a pipeline candidate, which carries the same fields),
+    with its re-simulated states; the horizon is ``len(us)``. rest: the other Result fields."""
+    return Result(problem=problem, method=method, seed=seed, status=status, cost=verdict.cost,
+                  cost_terms=verdict.cost_terms, reached_goal=verdict.reached_goal, goal_error=verdict.goal_error,
+                  collision_free=verdict.collision.collision_free, min_clearance=verdict.collision.min_clearance,
+                  horizon=len(us), dt=dt, xs=verdict.xs, us=us, modes=modes, reason=reason, **rest)

@@ -47,7 +47,7 @@ from ..environment import Environment, check_trajectory
 from ..evaluation import Score, mode_switches, score, switch_matrix
 from ..pipeline import SolveOptions, failure_result, solve_from_trajectory
 from ..problem import Problem
-from ..result import Result, SolveStatus, StageRecord, StageStatus
+from ..result import Result, SolveStatus, StageRecord, StageStatus, scored_result
 from ..systems import HybridSystem
 
 __all__ = ["KDRRTOptions", "Plan", "plan", "solve", "solve_then_chddp", "DEFAULT_HOW"]
@@ -429,12 +429,9 @@ def _plan_result(problem: Problem, system: HybridSystem, env: Environment, p: Pl
     else:
         status = SolveStatus.GOAL_NOT_REACHED
         reason = f"KDRRT plan misses the goal when re-simulated (error {np.round(sc.goal_error, 4).tolist()})"
-    res = Result(problem=problem.name, method=method, seed=p.seed, status=status, cost=sc.cost,
-                 cost_terms=sc.cost_terms, reached_goal=sc.reached_goal, goal_error=sc.goal_error,
-                 collision_free=sc.collision.collision_free, min_clearance=sc.collision.min_clearance,
-                 horizon=p.horizon, dt=system.dt,
-                 timings=dict(kdrrt=p.seconds, score=t_score, total=time.perf_counter() - t_start),
-                 xs=sc.xs, us=p.us, modes=p.modes, stages=dict(kdrrt=rec), reason=reason)
+    res = scored_result(problem.name, method, p.seed, sc, p.us, p.modes, system.dt, status, reason,
+                        timings=dict(kdrrt=p.seconds, score=t_score, total=time.perf_counter() - t_start),
+                        stages=dict(kdrrt=rec))
     return res, sc
 
 

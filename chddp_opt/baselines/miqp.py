@@ -67,7 +67,7 @@ from ..evaluation import score, switch_matrix
 from ..objective import ObjectiveWeights, control_scale
 from ..problem import Problem
 from ..regions import RegionSet, segment_regions
-from ..result import Result, SolveStatus, StageRecord, StageStatus
+from ..result import Result, SolveStatus, StageRecord, StageStatus, scored_result
 from ..systems import HybridSystem
 from .scip import SCIP_VERSION, solve_with_scip
 
@@ -951,11 +951,8 @@ def solve(problem: Problem, options=None, time_limit: float | None = None, *,
     rec = StageRecord(st, iterations=max(sol.nodes, 0), seconds=sol.seconds,
                       reason="" if optimal else f"{sol.solver} stopped: {sol.status}, gap {sol.gap:.3g}", details=details)
     timings["total"] = time.perf_counter() - t_start
-    return Result(problem=problem.name, method="miqp", seed=seed, status=status, cost=sc.cost,
-                  cost_terms=sc.cost_terms, reached_goal=sc.reached_goal, goal_error=sc.goal_error,
-                  collision_free=sc.collision.collision_free, min_clearance=sc.collision.min_clearance,
-                  horizon=int(T), dt=system.dt, timings=timings, xs=sc.xs, us=sol.us, modes=sol.modes,
-                  stages=dict(miqp=rec), reason=reason, regions=regions)
+    return scored_result(problem.name, "miqp", seed, sc, sol.us, sol.modes, system.dt, status, reason,
+                         timings=timings, stages=dict(miqp=rec), regions=regions)
 
 
 # --------------------------------------------------------------------------- cross-check study
