@@ -123,12 +123,14 @@ def _parser() -> argparse.ArgumentParser:
                         "the plan does not depend on it")
     s.add_argument("--quiet", action="store_true")
     s.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
+    s.set_defaults(func=_solve)
     b = sub.add_parser("bench", help="benchmarks")
     b.add_argument("which", choices=("speed", "pipeline", "quality"))
     b.add_argument("--json", action="store_true")
     b.add_argument("--runs", type=int, default=5)
     b.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     b.add_argument("problems", nargs="*")
+    b.set_defaults(func=_bench)
     _simulate_parser(sub)
     from .compare import add_parser as _compare_parser
 
@@ -176,6 +178,7 @@ def _simulate_parser(sub) -> None:
     m.add_argument("--plot", default=None, metavar="OUT.png", help="draw the rollout spread")
     m.add_argument("--json", action="store_true", help="print the report as JSON")
     m.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
+    m.set_defaults(func=_simulate)
 
 
 def _simulate(args) -> int:
@@ -466,12 +469,11 @@ def _solve(args) -> int:
 
     import chddp_opt
 
-    from .compiled import writable_folder
+    from .compiled import iris_cache
     from .pipeline import SolveOptions
 
     _quiet_native_logs()
-    iris = writable_folder("iris")
-    options = SolveOptions(seed=args.seed, cache_dir=None if iris is None else str(iris), workers=args.threads)
+    options = SolveOptions(seed=args.seed, cache_dir=iris_cache(), workers=args.threads)
     try:
         result = chddp_opt.solve(problem, options, method=args.method, seed=args.seed,
                                  time_limit=args.time_limit)
@@ -496,12 +498,6 @@ def _solve(args) -> int:
         _err(_one_line(f"chddp: no solution: {_no_solution_reason(result)}"))
         return EXIT_NO_SOLUTION
     return EXIT_SOLVED
-
-
-def _compare(args) -> int:
-    from .compare import run
-
-    return run(args)
 
 
 def _bench(args) -> int:
@@ -587,8 +583,7 @@ def main(argv: list[str] | None = None) -> int:
     debug = getattr(args, "debug", False)
     with _signals(), _quiet_libraries():
         try:
-            commands = {"solve": _solve, "bench": _bench, "simulate": _simulate, "compare": _compare}
-            return commands[args.command](args) if args.command in commands else args.func(args)
+            return args.func(args)  # each sub-command's parser names its function
         except KeyboardInterrupt:
             _err("chddp: interrupted")
             return EXIT_SIGINT

@@ -387,3 +387,10 @@ def writable_folder(name: str) -> Path | None:
         except OSError:
             continue
     return None
+
+
+def iris_cache() -> str | None:
+    """The IRIS region cache folder every command shares (:func:`writable_folder` ``"iris"``),
+    or None when no folder is writable (regions are then computed every time)."""
+    folder = writable_folder("iris")
+    return None if folder is None else str(folder)

@@ -253,11 +253,12 @@ def _homotopy(cfg: ReproduceConfig) -> tuple[Any, dict, list[dict], list[dict]]:
 
     import chddp_opt
 
+    from .compiled import iris_cache
     from .evaluation import mode_switches, switch_matrix, switching
     from .pipeline import SolveOptions
 
     _path, problem = _problem(cfg, cfg.homotopy_problem)
-    options = SolveOptions(seed=0, homotopy_classes=cfg.homotopy_classes, cache_dir=sw._iris_cache())
+    options = SolveOptions(seed=0, homotopy_classes=cfg.homotopy_classes, cache_dir=iris_cache())
     t = time.perf_counter()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")

@@ -207,7 +207,9 @@ class Sweep:
         from .pipeline import SolveOptions
 
         out = []
-        base_options = SolveOptions(cache_dir=_iris_cache())
+        from .compiled import iris_cache
+
+        base_options = SolveOptions(cache_dir=iris_cache())
         for shown, _resolved, problem in self.problems:
             for point in self.grid():
                 mapping, options, kd = _apply(problem, base_options, point)
@@ -220,15 +222,6 @@ class Sweep:
                                        problem=mapping, options=opts, kdrrt=kd, time_limit=self.time_limit,
                                        trajectory=self.trajectories))
         return out
-
-
-def _iris_cache() -> str | None:
-    from .compiled import cache_dir
-
-    try:
-        return str(cache_dir() / "iris")
-    except OSError:
-        return None
 
 
 def _plain(v: Any) -> Any:
