@@ -51,11 +51,10 @@ import numpy as np
 from .ddp import DDPOptions, final_gains
 from .environment import check_trajectory, place_footprint
 from .evaluation import goal_error
-from .models import OCP
-from .objective import ObjectiveWeights, one_hot
+from .objective import ObjectiveWeights
 from .problem import Problem
 from .regions import RegionSet, segment_separating_regions
-from .stage2 import Stage2Options, stage2_model
+from .stage2 import Stage2Options, stage2_ocp
 from .systems import HybridSystem, make_system
 from .systems.box_pushing import limit_surface_c
 
@@ -627,16 +626,9 @@ def barrier_gains(problem: Problem, result: Any, mu: float, *, regions: RegionSe
             regions = _regions_around(problem, system, xs, stage2.pieces_per_segment)
     if len(regions) != T:
         raise ValueError(f"regions: need one per segment ({T}), got {len(regions)}")
-    seg = np.arange(T)
-    used = max(len(regions.b[i]) for i in seg)
-    faces = next((f for f in stage2.face_buckets if f >= used), stage2.face_buckets[-1])
-    before = np.concatenate([seg[:1], seg[:-1]])  # knot t: segments t-1 and t (as stage 2)
-    params = np.hstack([one_hot(modes, system.n_modes), regions.padded(before, faces),
-                        regions.padded(seg, faces), np.zeros((T, 1)), np.full((T, 1), float(mu))])
-    terminal = np.concatenate([problem.goal, problem.goal_tolerance, regions.padded(seg[-1:], faces)[0],
-                               [float(mu)]]).astype(float)
-    ocp = OCP(stage2_model(system, weights, faces), np.asarray(problem.start, float), params, terminal,
-              system.lower[modes].copy(), system.upper[modes].copy())
+    ocp = stage2_ocp(system, weights, problem.start, np.asarray(problem.goal, float),
+                     np.asarray(problem.goal_tolerance, float), modes, regions, np.arange(T), 0.0, float(mu),
+                     stage2.face_buckets, slack=False)
     data = ocp.create_data()
     cost = ocp.cost_terms(xs, us).get("barrier", 0.0)
     if not np.isfinite(cost):
@@ -751,13 +743,15 @@ def closed_loop_study(paths: Sequence[str | os.PathLike], disturbance: Disturban
     (``Stage2Options(barrier_min=MU)``), so the plan itself keeps away from the walls and its
     gains come from that barrier. Returns one report per problem (plans, with their cost and
     clearance in ``Plan.info``, in ``report.plans``)."""
+    from .compiled import iris_cache
     from .pipeline import SolveOptions, solve
     from .problem import load_problem
 
+    cache = iris_cache()  # the regions of every solve below are the same
     reports = []
     for path in paths:
         problem = load_problem(path)
-        result = solve(problem, SolveOptions(seed=seed))
+        result = solve(problem, SolveOptions(seed=seed, cache_dir=cache))
         if not len(result.us):
             continue
         base = Plan.from_result(result, "closed loop")
@@ -775,7 +769,7 @@ def closed_loop_study(paths: Sequence[str | os.PathLike], disturbance: Disturban
             if len(kd.us):
                 plans.append(Plan.from_result(kd, "kdrrt open loop", K=None).open_loop("kdrrt open loop"))
         for floor in floors:
-            opts = SolveOptions(seed=seed, stage2=dataclasses.replace(
+            opts = SolveOptions(seed=seed, cache_dir=cache, stage2=dataclasses.replace(
                 Stage2Options(), barrier_min=floor, barrier_init=max(floor, Stage2Options().barrier_init)))
             r2 = solve(problem, opts)
             if len(r2.us):

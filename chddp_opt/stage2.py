@@ -40,7 +40,7 @@ from .regions import (RegionSet, RegionTest, obstacle_pieces, patch_regions, seg
 from .result import StageRecord, StageStatus
 from .systems import HybridSystem
 
-__all__ = ["Stage2Options", "Stage2Result", "Feasibility", "solve_stage2", "stage2_model"]
+__all__ = ["Stage2Options", "Stage2Result", "Feasibility", "solve_stage2", "stage2_model", "stage2_ocp"]
 
 
 @dataclass(frozen=True)
@@ -380,6 +380,37 @@ class Stage2Result:
     start_us: np.ndarray | None = None
 
 
+def face_count(regions: RegionSet, seg: np.ndarray, buckets: tuple) -> int:
+    """The smallest face bucket (compiled model size) that holds the regions regions[seg]."""
+    used = max(len(regions.b[i]) for i in np.unique(seg))
+    return next((f for f in buckets if f >= used), buckets[-1])
+
+
+def stage2_ocp(system: HybridSystem, weights: ObjectiveWeights, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray,
+               modes: np.ndarray, regions: RegionSet, seg: np.ndarray, weight: float, mu: float, buckets: tuple,
+               margin: float = 0.0, slack: bool = True) -> OCP:
+    """Stage 2's problem under modes (T,): knot t constrained to the regions of segments t-1 and
+    t (segment t in region regions[seg[t]], shrunk by margin), the region-violation penalty at
+    ``weight`` and the log barrier at ``mu`` (0: none); the terminal state in the last segment's
+    region. One model per mode (each knot evaluates only its own mode's dynamics); the all-modes
+    model fixes the layout and serves CasADi's mapped fallback. slack: the line search's
+    vectorised region test (with mu > 0)."""
+    T = len(modes)
+    faces = face_count(regions, seg, buckets)
+    rows_after = regions.padded(seg, faces, margin)
+    rows_before = np.concatenate([rows_after[:1], rows_after[:-1]])  # the same rows, one knot later
+    params = np.hstack([one_hot(modes, system.n_modes), rows_before, rows_after, np.full((T, 1), weight),
+                        np.full((T, 1), mu)])
+    last = rows_after[-1:]
+    terminal = np.concatenate([goal, tol, last[0], [mu]]).astype(float)
+    per_mode = tuple(stage2_model(system, weights, faces, a) for a in range(system.n_modes))
+    slack_fn = _region_slack(system, np.concatenate([rows_before, last]), np.concatenate([rows_after, last]),
+                             faces) if slack and mu > 0 else None
+    return OCP(stage2_model(system, weights, faces), np.asarray(x0, float), params, terminal,
+               system.lower[modes].copy(), system.upper[modes].copy(), models=per_mode, model_index=modes,
+               slack=slack_fn)
+
+
 def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray,
                  modes: np.ndarray, us_init: np.ndarray, ref: np.ndarray, feasibility: Feasibility,
                  options: Stage2Options = Stage2Options(),
@@ -397,29 +428,14 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     modes = np.asarray(modes, int)
     T = len(modes)
     x0 = np.asarray(x0, float)
-    lower, upper = system.lower[modes].copy(), system.upper[modes].copy()
-    P = one_hot(modes, system.n_modes)
     feas = feasibility
 
     def faces_for(regions: RegionSet, seg: np.ndarray) -> int:
-        used = max(len(regions.b[i]) for i in np.unique(seg))
-        return next((f for f in options.face_buckets if f >= used), options.face_buckets[-1])
+        return face_count(regions, seg, options.face_buckets)
 
     def ocp_for(regions: RegionSet, seg: np.ndarray, weight: float, mu: float, margin: float = 0.0) -> OCP:
-        faces = faces_for(regions, seg)
-        # knot t: segments t-1 and t
-        rows_after = regions.padded(seg, faces, margin)
-        rows_before = np.concatenate([rows_after[:1], rows_after[:-1]])  # the same rows, one knot later
-        params = np.hstack([P, rows_before, rows_after, np.full((T, 1), weight), np.full((T, 1), mu)])
-        last = rows_after[-1:]
-        terminal = np.concatenate([goal, tol, last[0], [mu]]).astype(float)
-        # one model per mode (each knot evaluates only its own mode's dynamics); the all-modes
-        # model fixes the layout and serves CasADi's mapped fallback
-        per_mode = tuple(stage2_model(system, weights, faces, a) for a in range(system.n_modes))
-        slack = _region_slack(system, np.concatenate([rows_before, last]), np.concatenate([rows_after, last]),
-                              faces) if mu > 0 else None
-        return OCP(stage2_model(system, weights, faces), x0, params, terminal, lower, upper,
-                   models=per_mode, model_index=modes, slack=slack)
+        return stage2_ocp(system, weights, x0, goal, tol, modes, regions, seg, weight, mu, options.face_buckets,
+                          margin)
 
     us = np.asarray(us_init, float)
     xs = system.rollout(x0, us, modes)
