@@ -10,6 +10,7 @@ threads over both cores measured the machine's load, ratios swinging from 0.07 t
 
 from __future__ import annotations
 
+import inspect
 import os
 import statistics
 import time
@@ -552,19 +553,23 @@ LINE_SEARCHES = {
 
 def stage2_calls(paths=None, options=None) -> list[tuple[str, tuple, dict]]:
     """The stage-2 solves the pipeline makes on each problem (default: the shipped box problems),
-    captured as (problem name, args, kwargs) of :func:`chddp_opt.stage2.solve_stage2`, so that
-    stage 2 can be re-run alone on the same inputs."""
+    captured as (problem name, (), arguments by name) of :func:`chddp_opt.stage2.solve_stage2`
+    (its deadline dropped), so that stage 2 can be re-run alone on the same inputs."""
     from . import pipeline
     from .problem import load_problem
 
     paths = paths or [p for p in shipped_problems() if os.path.basename(p).startswith("box_")]
     calls: list[tuple[str, tuple, dict]] = []
     real = pipeline.solve_stage2
+    signature = inspect.signature(real)
     for path in paths:
         problem = load_problem(path)
 
         def spy(*args, **kwargs):
-            calls.append((problem.name, args, kwargs))
+            bound = signature.bind(*args, **kwargs)
+            bound.apply_defaults()
+            # by name, and without the pipeline's deadline (a clock reading of that run)
+            calls.append((problem.name, (), dict(bound.arguments, deadline=None)))
             return real(*args, **kwargs)
 
         pipeline.solve_stage2 = spy
@@ -586,7 +591,7 @@ def stage2_line_search(paths=None, variants=None, repeats: int = 3, calls=None) 
     from dataclasses import replace
 
     from .ddp import HistoryCallback
-    from .stage2 import Stage2Options, solve_stage2
+    from .stage2 import solve_stage2
 
     variants = variants or LINE_SEARCHES
     calls = calls if calls is not None else stage2_calls(paths)
@@ -599,15 +604,10 @@ def stage2_line_search(paths=None, variants=None, repeats: int = 3, calls=None) 
         for pname, args, kwargs in calls:
             if pname != name:
                 continue
-            args = list(args)
-            base = kwargs.get("options", args[8] if len(args) > 8 else Stage2Options())
+            base = kwargs["options"]
             hist = HistoryCallback()
             ddp = replace(base.ddp, callbacks=base.ddp.callbacks + (hist,), **fields)
-            opts = replace(base, ddp=ddp)
-            if len(args) > 8:
-                args[8] = opts
-            else:
-                kwargs = dict(kwargs, options=opts)
+            kwargs = dict(kwargs, options=replace(base, ddp=ddp))
             t, c = time.perf_counter(), time.process_time()
             res = solve_stage2(*args, **kwargs)
             wall += time.perf_counter() - t
@@ -619,7 +619,7 @@ def stage2_line_search(paths=None, variants=None, repeats: int = 3, calls=None) 
                 objective.append(None)
             else:
                 objective.append(round(res.ddp.cost_terms["control"] + res.ddp.cost_terms["goal"], 6))
-                free &= bool(args[7].exact(res.ddp.xs).collision_free)
+                free &= bool(kwargs["feasibility"].exact(res.ddp.xs).collision_free)
         return dict(wall=wall, cpu=cpu, iterations=iters, accepted=accepted, trials=trials,
                     objective=objective, collision_free=free)
 

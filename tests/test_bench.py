@@ -144,6 +144,7 @@ def test_stage2_line_search_reruns_the_pipelines_stage2_inputs():
     maze = [p for p in bench.shipped_problems() if p.endswith("integrator_maze.yaml")]
     calls = bench.stage2_calls(maze)
     assert calls and all(name == "integrator_maze" for name, _, _ in calls)
+    assert all(kw["deadline"] is None and "feasibility" in kw for _, _, kw in calls)  # by name, no clock
     variants = {k: bench.LINE_SEARCHES[k] for k in ("tassa", "adaptive+boundary")}
     rows = bench.stage2_line_search(variants=variants, repeats=1, calls=calls)
     assert [r["variant"] for r in rows] == list(variants)
