@@ -351,10 +351,12 @@ def test_cli_finds_a_shipped_problem(tmp_path, capsys, monkeypatch):
 
 @pytest.mark.slow
 def test_closed_loop_study_on_box_easy():
-    """The study behind the README numbers on one shipped problem, N = 100 (about 15 s)."""
+    """The study behind the README's closed-loop table on one shipped problem, N = 100 (about
+    15 s): box_easy 1.00 success closed loop, 0.02 open loop; a plan kept off the walls by a
+    barrier floor of 0.01 does as well closed loop."""
     root = Path(__file__).resolve().parents[1]
     rep = S.closed_loop_study([root / "problems" / "box_easy.yaml"], rollouts=100, kdrrt=False)[0]
     closed, open_ = rep["closed loop"], rep["open loop"]
     assert closed.rate("reached")["rate"] - open_.rate("reached")["rate"] >= 0.5
-    floor = rep["floor 0.01 closed loop"]
-    assert floor.rate("success")["rate"] - closed.rate("success")["rate"] >= 0.3
+    assert closed.rate("success")["rate"] >= 0.95 and open_.rate("success")["rate"] <= 0.1
+    assert rep["floor 0.01 closed loop"].rate("success")["rate"] >= 0.95
