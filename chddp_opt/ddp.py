@@ -70,6 +70,25 @@ def _chol_solve(L, b, nf):
         b[i] = s / L[i, i]
 
 
+@nb.njit(cache=True, nogil=True, inline="always")
+def _chol_solve_columns(L, B, nf, nc):
+    """:func:`_chol_solve` on each of the columns B[:nf, :nc], in place, a row of all columns
+    at a time: the columns' divisions are independent and overlap, where one column after
+    another waits on each division in turn (the same operations per entry, so the same bits)."""
+    for i in range(nf):
+        for c in range(nc):
+            s = B[i, c]
+            for q in range(i):
+                s -= L[i, q] * B[q, c]
+            B[i, c] = s / L[i, i]
+    for i in range(nf - 1, -1, -1):
+        for c in range(nc):
+            s = B[i, c]
+            for q in range(i + 1, nf):
+                s -= L[q, i] * B[q, c]
+            B[i, c] = s / L[i, i]
+
+
 def _dims(n: int, m: int) -> tuple[tuple, tuple]:
     """The state and control sizes passed to the kernels as the lengths of tuples: a tuple's
     length is part of its numba type, so n and m are compile-time constants inside the backward
@@ -83,11 +102,12 @@ def _dims(n: int, m: int) -> tuple[tuple, tuple]:
 
 
 @nb.njit(cache=True, nogil=True)
-def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_iter, nshape, mshape):
+def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, W, state, idx, max_iter, nshape, mshape):
     """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
 
     Primal active set from d = 0 (feasible: the nominal control satisfies the bounds).
-    Writes d (m,), gains K (m, n) = 0 on clamped rows, free mask. Returns QP_OK, QP_NOT_PD if H
+    Writes d (m,), gains K (m, n) = 0 on clamped rows, free mask (W (m, n): work). The gains
+    reuse the factor of the last working set (the final free set). Returns QP_OK, QP_NOT_PD if H
     is not positive definite on the free set, or QP_MAX_ITER if the active set did not settle
     within max_iter changes (the caller raises the regularisation in both cases).
     """
@@ -102,7 +122,7 @@ def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_i
             state[i] = -1
         elif hi[i] <= 1e-12:
             state[i] = 1
-    nu = 0.0
+    nu, az = 0.0, 0.0
     settled = False
     eq_present = False
     for i in range(m):
@@ -213,38 +233,26 @@ def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, state, idx, max_i
             K[i, c] = 0.0
     if nf == 0:
         return QP_OK
-    has_eq = False
+    # the last pass of the loop factored this free set into L and solved z = (L L')^-1 a there
+    # (the same numbers a new factorisation would give)
     for r in range(nf):
-        if a[idx[r]] != 0.0:
-            has_eq = True
-        for c in range(nf):
-            HF[r, c] = H[idx[r], idx[c]]
-    if not _cholesky(HF, L, nf):
-        return QP_NOT_PD
-    az = 0.0
-    if has_eq:
-        for r in range(nf):
-            z[r] = a[idx[r]]
-        _chol_solve(L, z, nf)
-        for r in range(nf):
-            az += a[idx[r]] * z[r]
+        for c in range(n):
+            W[r, c] = -Qux[idx[r], c]
+    _chol_solve_columns(L, W, nf, n)
     for c in range(n):
-        for r in range(nf):
-            tmp[r] = -Qux[idx[r], c]
-        _chol_solve(L, tmp, nf)
         if has_eq:
             at = 0.0
             for r in range(nf):
-                at += a[idx[r]] * tmp[r]
+                at += a[idx[r]] * W[r, c]
             for r in range(nf):
-                tmp[r] -= z[r] * at / az
+                W[r, c] -= z[r] * at / az
         for r in range(nf):
-            K[idx[r], c] = tmp[r]
+            K[idx[r], c] = W[r, c]
     return QP_OK
 
 
 @nb.njit(cache=True, nogil=True)
-def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, tmp, no_eq, nshape, mshape) -> bool:
+def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, no_eq, nshape, mshape) -> bool:
     """The knot QP's answer when it is the unconstrained Newton step (most knots): no equality,
     no bound active at d = 0 and the Newton point inside the bounds. Same arithmetic as _qp_ws
     on that path (its first working set is then all-free and it stops at the Newton point), so
@@ -267,12 +275,9 @@ def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, tmp, no_eq, nshape, ms
     for i in range(m):
         d[i] = y[i]
         free[i] = True
-    for c in range(n):
-        for r in range(m):
-            tmp[r] = -Qux[r, c]
-        _chol_solve(L, tmp, m)
-        for r in range(m):
-            K[r, c] = tmp[r]
+        for c in range(n):
+            K[i, c] = -Qux[i, c]
+    _chol_solve_columns(L, K, m, n)
     return True
 
 
@@ -319,12 +324,12 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recomput
     HF = np.zeros((m, m))
     y = np.empty(m)
     z = np.empty(m)
-    tmp = np.empty(m)
     d = np.empty(m)
     lo = np.empty(m)
     hi = np.empty(m)
     qd = np.empty(m)  # Quu d
     QK = np.empty((m, n))  # Quu K
+    W = np.empty((m, n))  # the QP's gains before they are scattered to the free rows
     state = np.empty(m, np.int64)
     idx = np.empty(m, np.int64)
     no_eq = True
@@ -380,10 +385,10 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recomput
             lo[i] = lower[t, i] - ws[t, i]
             hi[i] = upper[t, i] - ws[t, i]
         Kt = K[t]
-        if _interior_newton(Huu, Qu, lo, hi, Qux, d, Kt, free[t], L, y, tmp, no_eq, nshape, mshape):
+        if _interior_newton(Huu, Qu, lo, hi, Qux, d, Kt, free[t], L, y, no_eq, nshape, mshape):
             code = QP_OK
         else:
-            code = _qp_ws(Huu, Qu, lo, hi, a, Qux, d, Kt, free[t], L, HF, y, z, tmp, state, idx, qp_iter,
+            code = _qp_ws(Huu, Qu, lo, hi, a, Qux, d, Kt, free[t], L, HF, y, z, W, state, idx, qp_iter,
                           nshape, mshape)
         if code != QP_OK:
             if native:  # a retry with a larger mu reuses D: fill the knots not reached
@@ -426,11 +431,11 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recomput
     return QP_OK, dV1, dV2, step_sum / T if T else 0.0
 
 
-def _qp(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, max_iter) -> int:
-    """The knot QP for H (m, m), Qux (m, n), with its own integer work arrays."""
+def _qp(H, g, lo, hi, a, Qux, d, K, free, max_iter) -> int:
+    """The knot QP for H (m, m), Qux (m, n), with its own work arrays."""
     m, n = Qux.shape
-    return _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, tmp, np.zeros(m, np.int64),
-                  np.empty(m, np.int64), max_iter, *_dims(n, m))
+    return _qp_ws(H, g, lo, hi, a, Qux, d, K, free, np.zeros((m, m)), np.zeros((m, m)), np.zeros(m), np.zeros(m),
+                  np.zeros((m, n)), np.zeros(m, np.int64), np.empty(m, np.int64), max_iter, *_dims(n, m))
 
 
 def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:

@@ -153,13 +153,70 @@ def test_knot_qp_matches_brute_force(seed):
     a = np.concatenate([np.zeros(m_u), np.ones(na)])
     d, K, free = np.zeros(m), np.zeros((m, 3)), np.zeros(m, np.bool_)
     Qux = rng.normal(size=(m, 3))
-    ws = [np.zeros((m, m)), np.zeros((m, m)), np.zeros(m), np.zeros(m), np.zeros(m)]
-    assert _qp(H, g, lo, hi, a, Qux, d, K, free, *ws, 100) == QP_OK
+    assert _qp(H, g, lo, hi, a, Qux, d, K, free, 100) == QP_OK
     ref, ref_val = _brute_force_qp(H, g, lo, hi, a)
     assert 0.5 * d @ H @ d + g @ d == pytest.approx(ref_val, abs=1e-9)
     assert abs(a @ d) < 1e-12 and np.all(d >= lo - 1e-12) and np.all(d <= hi + 1e-12)
     assert np.all(K[~free] == 0.0)
     assert np.allclose(a @ K, 0.0)  # gains keep p on the simplex
+
+
+def _riccati(D, DT, n, m, mu):
+    """Tassa's backward recursion in dense numpy (no bounds): k, K, dV1, dV2."""
+    T = len(D)
+    o = np.cumsum([n, n * n, n * m + 1, n, m, n * n, m * n, m * m])
+    Vx, Vxx = DT[1:1 + n], DT[1 + n:].reshape(n, n)
+    k, K, dV1, dV2 = np.zeros((T, m)), np.zeros((T, m, n)), 0.0, 0.0
+    for t in range(T - 1, -1, -1):
+        r = D[t]
+        fx, fw = r[o[0]:o[1]].reshape(n, n), r[o[1]:o[1] + n * m].reshape(n, m)
+        lx, lw = r[o[2]:o[3]], r[o[3]:o[4]]
+        lxx, lwx, lww = r[o[4]:o[5]].reshape(n, n), r[o[5]:o[6]].reshape(m, n), r[o[6]:o[7]].reshape(m, m)
+        Qx, Qu = lx + fx.T @ Vx, lw + fw.T @ Vx
+        Qxx, Qux, Quu = lxx + fx.T @ Vxx @ fx, lwx + fw.T @ Vxx @ fx, lww + fw.T @ Vxx @ fw
+        H = 0.5 * (Quu + Quu.T) + mu * np.eye(m)
+        k[t], K[t] = -np.linalg.solve(H, Qu), -np.linalg.solve(H, Qux)
+        dV1 += k[t] @ Qu
+        dV2 += 0.5 * k[t] @ Quu @ k[t]
+        Vx = Qx + K[t].T @ Quu @ k[t] + K[t].T @ Qu + Qux.T @ k[t]
+        Vxx = Qxx + K[t].T @ Quu @ K[t] + K[t].T @ Qux + Qux.T @ K[t]
+        Vxx = 0.5 * (Vxx + Vxx.T)
+    return k, K, dV1, dV2
+
+
+@pytest.mark.parametrize("zeros", [0.0, 0.5, 0.9])
+def test_backward_pass_matches_dense_riccati(zeros):
+    """On random knot derivatives, dense or with exact zeros in f_x and f_w as in the shipped
+    models (whole rows and columns among them), the backward pass gives the gains and expected
+    improvement of Tassa's recursion written out in numpy."""
+    from chddp_opt.ddp import _backward, _dims
+    from chddp_opt.models import kernel_arrays
+
+    n, m, T, mu = 3, 2, 12, 0.5  # the warmed-up unicycle size: no new compile
+    rng = np.random.default_rng(int(zeros * 10))
+    S = n + n * n + n * m + 1 + n + m + n * n + m * n + m * m
+    D = rng.normal(size=(T, S))
+    o = np.cumsum([n, n * n, n * m + 1, n, m, n * n, m * n, m * m])
+    for t in range(T):
+        f = D[t, o[0]:o[1] + n * m]
+        f[rng.random(f.size) < zeros] = 0.0
+        if t % 3 == 0:
+            D[t, o[0] + n * (t % n):o[0] + n * (t % n + 1)] = 0.0  # a row of f_x
+            D[t, o[1] + (t % m):o[1] + n * m:m] = 0.0  # a column of f_w
+        A, B = rng.normal(size=(n, n)), rng.normal(size=(m, m))
+        D[t, o[4]:o[5]] = (A @ A.T + np.eye(n)).ravel()
+        D[t, o[6]:o[7]] = (B @ B.T + np.eye(m)).ravel()
+    C = rng.normal(size=(n, n))
+    DT = np.concatenate([[0.0], rng.normal(size=n), (C @ C.T).ravel()])
+    k, K, free = np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_)
+    big = np.full((T, m), 1e9)
+    code, dV1, dV2, _ = _backward(*kernel_arrays(), np.zeros((T + 1, n)), np.zeros((T, m)), np.zeros((T, 0)),
+                                  np.zeros(0), D, DT, False, mu, -big, big, np.zeros(m), k, K, free, 50,
+                                  *_dims(n, m))
+    k_ref, K_ref, dV1_ref, dV2_ref = _riccati(D, DT, n, m, mu)
+    assert code == QP_OK and free.all()
+    assert np.allclose(k, k_ref, rtol=1e-9, atol=1e-12) and np.allclose(K, K_ref, rtol=1e-9, atol=1e-12)
+    assert dV1 == pytest.approx(dV1_ref, rel=1e-9) and dV2 == pytest.approx(dV2_ref, rel=1e-9)
 
 
 def test_gains_are_computed_on_the_returned_trajectory():
