@@ -115,7 +115,8 @@ class SolveOptions:
         cache_dir: IRIS cache folder (None: no cache).
         workers: threads for the independent stage runs (the horizon search, the stage-1
             portfolio, the stage-2 runs of its mode sequences, the other seeds beside the
-            shortest seed's stage 2; :mod:`chddp_opt.threads`); None: ``$CHDDP_THREADS``, else
+            shortest seed's stage 2, the merge search's next lengths speculatively;
+            :mod:`chddp_opt.threads`); None: ``$CHDDP_THREADS``, else
             min(2, CPU count) (batch runs set 1 in their worker processes); 1: one after the
             other. The result does not depend on it (each run is pure in its arguments and
             results are taken in the one-by-one order; only a time limit can cut at a
@@ -557,31 +558,60 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
     (a colliding start is restored into the current trajectory's regions); a valid result becomes
     the current plan. Returns the valid plans found (the caller keeps one only when objective
     plus switching cost drops) and the search's record. Nothing here depends on the switch cost.
+    On several threads the next lengths' trials run side by side (see below); the plans and the
+    record are the same.
     """
     t0 = time.perf_counter()
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
-    current, plans, tried, iterations = cand, [], [], 0
-    for L in opts.modes_min_lengths:
+
+    def trial(current: Candidate, modes: np.ndarray) -> tuple[int, Stage2Result] | None:
         if ctx.expired():
-            break
-        modes = merge_short_segments(current.modes, L)
-        if np.array_equal(modes, current.modes):
-            continue
+            return None
         us0 = _carry_controls(current.us, current.modes, modes)
         _, us_t, tr = track(system, x0, goal, tol, current.xs, modes, us0, opts.stage1)
         feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
         s2 = solve_stage2(system, x0, goal, tol, modes, us_t, current.xs, feas, opts.stage2, opts.weights,
                           guide=current.stage2.segment_regions, deadline=ctx.deadline)
-        iterations += tr.iterations + s2.record.iterations
-        tried.append(int(L))
-        if s2.ddp is None:
-            continue
-        c = replace(current, stage2=s2, us=s2.ddp.ws, modes=modes, score=ctx.score(s2.ddp.ws, modes),
-                    origin="stage 2", note=f"{cand.note}; merged runs shorter than {L} knots".lstrip("; "))
-        if c.success:
-            plans.append(c)
-            current = c
+        return tr.iterations + s2.record.iterations, s2
+
+    # Speculative: the trials of the next lengths run side by side from the current plan, as if
+    # each before them fails (most do); they are read in order, and after a success the rest
+    # are run again from the new plan. A trial is pure in its arguments, so the plans and the
+    # record are those of trying one length after another.
+    current, plans, tried, iterations = cand, [], [], 0
+    lengths = list(opts.modes_min_lengths)
+    while lengths:
+        merged = [merge_short_segments(current.modes, L) for L in lengths]
+        distinct = []  # the trials to run: each new mode sequence once, as many as there are threads
+        for modes in merged:
+            if not np.array_equal(modes, current.modes) and not any(np.array_equal(modes, d) for d in distinct):
+                distinct.append(modes)
+        distinct = distinct[:ctx.options.threads]
+        done = run_all(ctx, [lambda cur=current, md=md: trial(cur, md) for md in distinct])
+        read = 0
+        for L, modes in zip(lengths, merged):
+            if np.array_equal(modes, current.modes):
+                read += 1
+                continue
+            j = next((j for j, d in enumerate(distinct) if np.array_equal(modes, d)), None)
+            if j is None or done[j] is None:  # not run yet (beyond this batch) or the time limit
+                break
+            read += 1
+            its, s2 = done[j]
+            iterations += its
+            tried.append(int(L))
+            if s2.ddp is None:
+                continue
+            c = replace(current, stage2=s2, us=s2.ddp.ws, modes=modes, score=ctx.score(s2.ddp.ws, modes),
+                        origin="stage 2", note=f"{cand.note}; merged runs shorter than {L} knots".lstrip("; "))
+            if c.success:
+                plans.append(c)
+                current = c
+                break
+        if ctx.expired():  # the next length would not start
+            break
+        lengths = lengths[read:]
     record = StageRecord(StageStatus.CONVERGED, iterations, time.perf_counter() - t0,
                          details=dict(tried=tried, valid=len(plans), switches_before=mode_switches(cand.modes),
                                       switches=[mode_switches(c.modes) for c in plans]))

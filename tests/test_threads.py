@@ -159,6 +159,25 @@ def test_pipeline_threads_give_the_same_result(tmp_path):
     assert [c.cost for c in one.candidates] == [c.cost for c in two.candidates]
 
 
+def test_speculative_merge_search_gives_the_sequential_plans(tmp_path):
+    """integrator_maze's mode-sequence search merges runs shorter than 3 and 10 knots (both
+    valid) and then 25 (not): with 2 or 3 threads the later lengths run speculatively from the
+    plan before them and are run again after each success; the plans and the search's record
+    (lengths tried, iterations) are those of one thread, trying one length after another."""
+    from chddp_opt.pipeline import SolveOptions, solve
+    from chddp_opt.problem import load_problem
+
+    problem = load_problem(Path(__file__).resolve().parents[1] / "problems" / "integrator_maze.yaml")
+    runs = [solve(problem, SolveOptions(workers=w, cache_dir=str(tmp_path))) for w in (1, 2, 3)]
+    records = [[(c.modes_record.iterations, c.modes_record.details) for c in r.candidates
+                if c.modes_record is not None] for r in runs]
+    assert records[0] and records[0][0][1]["tried"] == [3, 10, 25] and records[0][0][1]["valid"] == 2
+    assert records[1] == records[0] and records[2] == records[0]
+    for r in runs[1:]:
+        assert [c.cost for c in r.candidates] == [c.cost for c in runs[0].candidates]
+        np.testing.assert_array_equal(r.us, runs[0].us)
+
+
 def test_a_first_solve_on_threads_with_an_empty_compile_cache_ends(tmp_path):
     """Every model is built and compiled during the solve, while the other thread waits on the
     calling thread: the path that hung before (a deadlock shows as the timeout)."""
