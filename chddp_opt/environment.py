@@ -270,12 +270,16 @@ def _depths(env: Environment, verts: np.ndarray, placed: np.ndarray) -> np.ndarr
     return best
 
 
-def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.ndarray) -> CollisionReport:
+def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.ndarray,
+                     clearance: bool = True) -> CollisionReport:
     """Exact collision check of a trajectory.
 
     env: the environment.
     footprint: (k, 2) convex polygon in the body frame, or None for a point robot.
     poses: (N, 3) rows (x, y, theta).
+    clearance: also the minimum clearance (and the depth of a collision); False: the verdict
+    alone (min_clearance NaN, first_collision None when it collides), which needs no distance
+    queries and stops at the first colliding placement: what a line search asks.
 
     The footprint placed at each pose and swept between consecutive poses (convex hull of
     consecutive placements, with the step subdivided so that each sub-step rotates by at most
@@ -300,14 +304,15 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
     ws_clear = np.min(np.minimum.reduce([verts[..., 0] - x0, x1 - verts[..., 0],
                                          verts[..., 1] - y0, y1 - verts[..., 1]]), axis=1)  # (N,)
     pose_bad = ws_clear < 0.0
+    obs_clear = np.full(n, math.inf)
     if has_obs:
-        idx, dist = tree.query_nearest(placed, return_distance=True, all_matches=False)
-        obs_clear = np.full(n, math.inf)
-        np.minimum.at(obs_clear, idx[0], dist)
+        if clearance:
+            idx, dist = tree.query_nearest(placed, return_distance=True, all_matches=False)
+            np.minimum.at(obs_clear, idx[0], dist)
         hit = tree.query(placed, predicate="intersects")
         pose_bad[hit[0]] = True
-    else:
-        obs_clear = np.full(n, math.inf)
+    if not clearance and np.any(pose_bad):
+        return CollisionReport(False, math.nan, None)
     clear = np.minimum(ws_clear, obs_clear)
 
     # -- sweeps between consecutive poses
@@ -343,6 +348,8 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
         sweep_bad[bad_steps + 1] = True
 
     bad = pose_bad | sweep_bad
+    if not clearance:
+        return CollisionReport(not np.any(bad), math.nan, None)
     if not np.any(bad):
         return CollisionReport(True, float(np.min(clear)), None)
     first = int(np.argmax(bad))

@@ -343,8 +343,12 @@ class Feasibility:
     def exact(self, xs: np.ndarray) -> CollisionReport:
         return check_trajectory(self.env, self.system.footprint, self.system.config(xs))
 
+    def collision_free(self, xs: np.ndarray) -> bool:
+        """The exact check's verdict alone (no clearance queries)."""
+        return check_trajectory(self.env, self.system.footprint, self.system.config(xs), clearance=False).collision_free
+
     def ok(self, xs: np.ndarray) -> bool:
-        return self.in_regions(xs) and self.exact(xs).collision_free
+        return self.in_regions(xs) and self.collision_free(xs)
 
     def patched(self, xs: np.ndarray) -> "Feasibility | None":
         """This test with separating regions added so that every segment of xs shares a region,
@@ -441,7 +445,7 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     xs = system.rollout(x0, us, modes)
     note = ""
     restoration_iters = 0
-    if not feas.exact(xs).collision_free:
+    if not feas.collision_free(xs):
         # restoration: pull the footprints into the guide's regions, or into IRIS regions
         # assigned along the reference path
         if guide is not None:
@@ -457,9 +461,9 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
             res = solve_ddp(ocp_for(pull, seg, weight, 0.0, options.restoration_margin), us, ddp_opts)
             restoration_iters += res.iterations
             us, xs = res.ws, res.xs
-            if feas.exact(xs).collision_free:
+            if feas.collision_free(xs):
                 break
-        if not feas.exact(xs).collision_free:
+        if not feas.collision_free(xs):
             record = StageRecord(StageStatus.RESTORATION_FAILED, restoration_iters, time.perf_counter() - t0,
                                  "the stage-1 trajectory collides and the region penalty could not pull it "
                                  "into the free-space regions", dict(restoration_iterations=restoration_iters))
@@ -495,7 +499,7 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         return bool(np.all(state["free"] & (slack >= sagitta(xn) + 1e-12)))
 
     def accept(xn, wn):  # the barrier kept xn in its regions (finite cost); the exact check judges
-        if implied_free(xn) or feas.exact(xn).collision_free:
+        if implied_free(xn) or feas.collision_free(xn):
             iterates.append(xn)
             return True
         return False

@@ -141,6 +141,27 @@ def test_random_poses_agree_with_shapely(env):
         assert rep.min_clearance >= 0 if truth else rep.min_clearance <= 0
 
 
+@pytest.mark.parametrize("footprint", [SQUARE, None], ids=["square", "point"])
+def test_verdict_without_clearance_is_the_full_checks(env, footprint):
+    """clearance=False (stage 2's line search) gives the full check's verdict on random walks
+    that collide at a pose, only in a sweep, leave the workspace or stay free, with no distances."""
+    rng = np.random.default_rng(3)
+    verdicts = set()
+    for _ in range(60):
+        start = np.array([rng.uniform(0.5, 9.5), rng.uniform(0.5, 9.5), rng.uniform(-3, 3)])
+        steps = rng.normal(scale=[0.15, 0.15, 0.3], size=(rng.integers(2, 40), 3))
+        poses = start + np.cumsum(steps, axis=0)
+        full = check_trajectory(env, footprint, poses)
+        quick = check_trajectory(env, footprint, poses, clearance=False)
+        assert quick.collision_free == full.collision_free
+        assert math.isnan(quick.min_clearance)
+        verdicts.add(full.collision_free)
+    assert verdicts == {True, False}
+    across = np.array([[5.5, 5.0, 0.0], [6.5, 5.0, 0.0]])  # both poses free, the sweep hits the thin wall
+    assert not check_trajectory(env, footprint, across).collision_free
+    assert not check_trajectory(env, footprint, across, clearance=False).collision_free
+
+
 def test_rotating_200_poses_agree_with_dense_shapely(env):
     """A fast rotation needs sub-steps: the sweep check agrees with a dense shapely sampling."""
     t = np.linspace(0, 1, 200)
