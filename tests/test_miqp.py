@@ -238,7 +238,9 @@ def test_formulations_agree_on_the_optimum(small, chddp_small):
 
 def test_time_limit_returns_incumbent_with_gap():
     """A T = 20 problem that SCIP cannot prove optimal in 0.5 s: it still returns a
-    scored incumbent, its bound and gap, and the stage says TIME_LIMIT."""
+    scored incumbent, its bound and gap, and the stage says TIME_LIMIT. Which incumbent SCIP
+    holds at 0.5 s depends on the machine's load: an unpolished one can touch the obstacle
+    within SCIP's tolerances (seen under the full test run), and the score then says so."""
     p = parse_problem(dict(BASE, name="one_obstacle", system_params=dict(modes=8), horizon=20,
                            workspace=[[0, 0], [2, 2]], start=[0.2, 1.0], goal=[1.8, 1.0],
                            obstacles=[[[0.8, 0.7], [1.2, 0.7], [1.2, 1.3], [0.8, 1.3]]]))
@@ -251,8 +253,10 @@ def test_time_limit_returns_incumbent_with_gap():
     assert d["bound"] <= d["incumbent"] + 1e-9
     # exact when polished; else SCIP's own value, within its cone tolerances
     assert res.cost == pytest.approx(d["incumbent"], rel=1e-7 if d["polished"] else 1e-5)
-    assert res.status in (SolveStatus.SOLVED, SolveStatus.GOAL_NOT_REACHED)  # scored, not trusted
-    assert res.collision_free
+    # scored, not trusted: the verdict is the exact check's
+    assert res.status in (SolveStatus.SOLVED, SolveStatus.GOAL_NOT_REACHED, SolveStatus.COLLISION)
+    assert (res.status is SolveStatus.COLLISION) == (not res.collision_free)
+    assert res.collision_free or not d["polished"]  # a polished incumbent is exactly inside its regions
 
 
 def test_warm_start_is_an_incumbent(small, chddp_small):
