@@ -262,7 +262,6 @@ class Candidate:
                     stages={k: r.to_json() for k, r in self.stages().items()})
 
 
-
 def run_all(ctx: Context, jobs: list) -> list:
     """Results of the zero-argument callables ``jobs``, in order, on ``options.threads`` threads
     (:func:`chddp_opt.threads.run_all`)."""

@@ -18,7 +18,7 @@ from .ddp import Status as DDPStatus
 from .evaluation import mode_switches, shortest_segment
 from .files import jsonable, number
 
-__all__ = ["SolveStatus", "StageStatus", "StageRecord", "Result"]
+__all__ = ["SolveStatus", "StageStatus", "StageRecord", "Result", "scored_result"]
 
 
 class SolveStatus(enum.Enum):
