@@ -156,20 +156,18 @@ class RegionSet:
         with inactive rows ``0 v - 1 <= 0``; b is lowered by ``margin``. A region with more than
         ``faces`` faces keeps the ones nearest its centroid."""
         index = np.asarray(index, int)
-        rows = np.zeros((len(index), 3 * faces))
+        regions, inverse = np.unique(index, return_inverse=True)
+        rows = np.zeros((len(regions), 3 * faces))  # one row per region used, then one per index
         rows[:, 2 * faces:] = 1.0
-        for i in np.unique(index):
+        for r, i in enumerate(regions):
             A, b = self.A[i], self.b[i] - margin
             if len(b) > faces:
                 centre = np.asarray(region_polygon(A, b).centroid.coords[0])
                 keep = np.argsort((b - A @ centre) / np.linalg.norm(A, axis=1))[:faces]
                 A, b = A[keep], b[keep]
-            row = np.zeros(3 * faces)
-            row[2 * faces:] = 1.0
-            row[:2 * len(b)] = A.ravel()
-            row[2 * faces:2 * faces + len(b)] = b
-            rows[index == i] = row
-        return rows
+            rows[r, :2 * len(b)] = A.ravel()
+            rows[r, 2 * faces:2 * faces + len(b)] = b
+        return rows[inverse.reshape(-1)]
 
     def extended(self, A_new, b_new) -> "RegionSet":
         """This set plus extra (A, b) regions (coverage stays the IRIS one)."""

@@ -204,6 +204,8 @@ def test_nearest_padded_and_extended():
     np.testing.assert_allclose(A[4:], 0.0)
     np.testing.assert_allclose(b[4:], 1.0)  # padding rows 0 v - 1 <= 0 hold for every v
     np.testing.assert_array_equal(rows[0], rows[2])
+    np.testing.assert_allclose(rows[1, :8].reshape(4, 2), reg.A[1])  # each index its own region's rows
+    np.testing.assert_allclose(rows[1, 12:16], reg.b[1] - 0.1)
     big = reg.extended([np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])], [np.array([5.0, -4.0, 1.0, 0.0])])
     assert len(big) == 3 and big.n_iris == 2 and len(reg) == 2
     assert big.vertex_membership(np.array([[[4.5, 0.5]]])).tolist() == [[False, False, True]]
