@@ -480,8 +480,12 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         """(T,) least slack b - A v over the footprint vertices v of both knots of each segment;
         A (T, F, 2), b (T, F): each segment's region (padded rows have slack 1)."""
         verts = place_footprint(system.footprint, system.config(xn))  # (T+1, k, 2)
-        return np.minimum(np.min(b[:, None, :] - np.einsum("tfj,tkj->tkf", A, verts[:-1]), axis=(1, 2)),
-                          np.min(b[:, None, :] - np.einsum("tfj,tkj->tkf", A, verts[1:]), axis=(1, 2)))
+        A0, A1 = A[:, None, :, 0], A[:, None, :, 1]
+
+        def least(v):  # A v written out: einsum's two products and one sum (the same bits), 2x faster
+            return np.min(b[:, None, :] - (A0 * v[:, :, None, 0] + A1 * v[:, :, None, 1]), axis=(1, 2))
+
+        return np.minimum(least(verts[:-1]), least(verts[1:]))
 
     def sagitta(xn: np.ndarray) -> np.ndarray:
         """(T,) largest distance a footprint vertex strays from the straight line between its
