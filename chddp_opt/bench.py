@@ -225,7 +225,8 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None, one_th
     - ``cold_*``: ``cold_runs`` rounds, each with an empty IRIS cache for every problem (regions
       computed; compiled code already loaded).
     - ``warm_*``: ``runs`` rounds with the IRIS regions cached (a user's second run).
-    - ``one_thread_*`` (with ``one_thread``): the same warm runs with ``workers=1``, interleaved
+    - ``one_thread_*`` (with ``one_thread``, when the base runs on more threads): the same warm
+      runs with ``workers=1``, interleaved
       with them; ``thread_speedup`` = one_thread_median_s / warm_median_s (the result is the
       same: ``same_result``).
     Minimum and median of each; the stage times (regions_s, seed_s, stage1_s, stage2_s) are warm
@@ -240,6 +241,7 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None, one_th
     from .problem import load_problem
 
     base = options or SolveOptions()
+    one_thread = one_thread and base.threads > 1  # else the same runs twice
     problems = [load_problem(p) for p in (paths or shipped_problems())]
     first, cold, warm = {}, {p.name: [] for p in problems}, {p.name: [] for p in problems}
     single = {p.name: [] for p in problems}

@@ -544,7 +544,7 @@ def _bench(args) -> int:
         _out(json.dumps(rows))
     else:
         _out(f"{'problem':<20} {'total':>7} {'regions':>8} {'seed':>7} {'stage1':>7} {'stage2':>7} "
-             f"{'1 thread':>8} {'speedup':>7}  success")
+             f"{'1 thread':>8} {'speedup':>7}  same plan, success")
         for r in rows:
             _out(f"{r['problem']:<20} {r['median_total_s']:>7.2f} {r['regions_s']:>8.2f} {r['seed_s']:>7.3f} "
                  f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f} "

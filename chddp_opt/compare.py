@@ -46,6 +46,7 @@ from typing import Sequence
 import numpy as np
 
 from .files import jsonable, write_json_atomic
+from .threads import one_thread_per_solve
 
 __all__ = ["compare", "format_table", "add_parser", "run", "SEEDED_METHODS", "METHOD_MODULES"]
 
@@ -62,10 +63,6 @@ class _Job:
     method: str
     seed: int
     time_limit: float | None
-
-
-def _one_thread() -> None:
-    os.environ["CHDDP_THREADS"] = "1"  # worker processes share the cores: no threads per solve
 
 
 def _run_job(job: _Job) -> dict:
@@ -358,7 +355,7 @@ def _execute(jobs: list[_Job], workers: int, progress: bool | None, names: dict)
             import multiprocessing
 
             ctx = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=_one_thread) as ex:
+            with ProcessPoolExecutor(max_workers=workers, mp_context=ctx, initializer=one_thread_per_solve) as ex:
                 futures = {ex.submit(_run_job, j): j for j in jobs}
                 for f in as_completed(futures):
                     try:

@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import enum
 import math
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -31,6 +32,8 @@ import numpy as np
 
 from .models import OCP, OCPData, knot_diff, terminal_diff
 from .threads import lazy
+
+_GAINS_LOCK = threading.Lock()  # see DDPResult._gains
 
 # ----------------------------------------------------------------------------------------------
 # numba kernels
@@ -604,7 +607,7 @@ class DDPResult:
     _gains_fn: Callable | None = field(repr=False, default=None)
     _terms_fn: Callable | None = field(repr=False, default=None)
 
-    @lazy
+    @lazy(lock=_GAINS_LOCK)  # final_gains writes the solve's derivative buffers: one thread at a time
     def _gains(self) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
         return self._gains_fn() if self._gains_fn is not None else None
 

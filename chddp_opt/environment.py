@@ -278,8 +278,8 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
     footprint: (k, 2) convex polygon in the body frame, or None for a point robot.
     poses: (N, 3) rows (x, y, theta).
     clearance: also the minimum clearance (and the depth of a collision); False: the verdict
-    alone (min_clearance NaN, first_collision None when it collides), which needs no distance
-    queries and stops at the first colliding placement: what a line search asks.
+    alone (min_clearance NaN, first_collision None), which needs no distance queries and skips
+    the sweeps when a placement collides: what a line search asks.
 
     The footprint placed at each pose and swept between consecutive poses (convex hull of
     consecutive placements, with the step subdivided so that each sub-step rotates by at most
@@ -289,7 +289,7 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
     poses = np.asarray(poses, dtype=float).reshape(-1, 3)
     n = len(poses)
     if n == 0:
-        return CollisionReport(True, math.inf, None)
+        return CollisionReport(True, math.inf if clearance else math.nan, None)
     (x0, y0), (x1, y1) = env.workspace
     tree = env._tree()
     has_obs = len(env.obstacles) > 0
@@ -313,7 +313,6 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
         pose_bad[hit[0]] = True
     if not clearance and np.any(pose_bad):
         return CollisionReport(False, math.nan, None)
-    clear = np.minimum(ws_clear, obs_clear)
 
     # -- sweeps between consecutive poses
     sweep_bad = np.zeros(n, dtype=bool)   # sweep_bad[i]: the sweep from pose i-1 to i collides
@@ -350,6 +349,7 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
     bad = pose_bad | sweep_bad
     if not clearance:
         return CollisionReport(not np.any(bad), math.nan, None)
+    clear = np.minimum(ws_clear, obs_clear)
     if not np.any(bad):
         return CollisionReport(True, float(np.min(clear)), None)
     first = int(np.argmax(bad))

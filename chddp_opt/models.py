@@ -377,6 +377,9 @@ class KnotModel:
 
     def _mapped(self, kind: str, T: int) -> ca.Function:
         key = (kind, T)
+        hit = self._maps.get(key)  # hits without the lock (a model build holds it for long)
+        if hit is not None:
+            return hit
         fn = self.step if kind == "rollout" else getattr(self, kind)  # compiled (on_caller) before any lock
         with SYMBOLIC_LOCK:
             if key not in self._maps:

@@ -375,12 +375,15 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
         return solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
                             p_init=p0, deadline=ctx.deadline)
 
-    # the first (plain) run first, then the others from the last: the long runs (the larger
-    # switching weight, single-mode starts) come last in the list, and started early they do
-    # not leave one thread finishing alone (the order of the results is the list's)
-    order = [0] + list(range(len(starts) - 1, 0, -1))
-    done = run_all(ctx, [lambda i=i: run(i, *starts[i]) for i in order])
-    results = [done[order.index(i)] for i in range(len(starts))]
+    # on threads, the first (plain) run first, then the others from the last: the long runs (the
+    # larger switching weight, single-mode starts) come last in the list, and started early they
+    # do not leave one thread finishing alone; on one thread the list's order (what a time limit
+    # cuts); the results are taken in the list's order either way
+    n = len(starts)
+    order = [0] + list(range(n - 1, 0, -1)) if ctx.options.threads > 1 else list(range(n))
+    results: list = [None] * n
+    for i, s1 in zip(order, run_all(ctx, [lambda i=i: run(i, *starts[i]) for i in order])):
+        results[i] = s1
     entries: list[Stage1Entry] = []
     for (w, start), s1 in zip(starts, results):
         if s1 is None:
@@ -438,15 +441,17 @@ def stage2_plans(ctx: Context, seed_path: SeedPath, T: int, ref: np.ndarray, ent
             return None
         return replace(_finish(ctx, seed_path, T, e.result, ref), start=e.start)
 
-    # the picked ones together, then as many of the rest as could still be needed (one batch);
-    # plans are taken in order and end where the one-by-one rule would have ended them
+    # the picked ones together, then batches of the rest, each as large as the successes still
+    # missing: the one-by-one rule starts every one of them (a run adds at most one success);
+    # plans are taken in order and end where that rule would have ended them
     done = run_all(ctx, [lambda i=i, e=e: run(i, e) for i, e in enumerate(picked)])
-    missing = len(picked) - sum(c is not None and c.success for c in done)
-    if missing > 0 and rest and done[-1] is not None:
-        done += run_all(ctx, [lambda e=e: run(1, e) for e in rest[:missing]])
-        # the one-by-one rule would also try the next ones while some of these failed
-        while sum(c is not None and c.success for c in done) < len(picked) and len(done) < len(picked) + len(rest):
-            done.append(run(1, rest[len(done) - len(picked)]))
+    used = 0
+    while None not in done and used < len(rest):
+        missing = len(picked) - sum(c.success for c in done)
+        if missing <= 0:
+            break
+        done += run_all(ctx, [lambda e=e: run(1, e) for e in rest[used:used + missing]])
+        used += missing
     if work is not None:
         work["stage2"] = work.get("stage2", 0.0) + sum(c.stage2.record.seconds for c in done if c is not None)
     plans = []

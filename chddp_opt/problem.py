@@ -774,7 +774,6 @@ def _position_indices(system_obj: Any) -> tuple[int, ...]:
 def save_problem(problem: Problem, path: str | os.PathLike) -> None:
     """Write ``problem`` as a YAML problem file, atomically (temp file + os.replace)."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
     d = problem.to_dict()
     for key in ("horizon", "mode_switch_cost"):  # absent = chosen by the pipeline / system
         if d[key] is None:

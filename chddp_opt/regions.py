@@ -545,20 +545,6 @@ def obstacle_pieces(env: Environment) -> list[Polygon]:
     return env._cache[key]
 
 
-def _halfplanes_beyond(shapes: np.ndarray, pieces: np.ndarray, margin: float
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """For each shape (k,) and convex obstacle piece (P,), the half-plane ``nrm @ x <= off``
-    through the piece's point nearest the shape, normal to the nearest-point segment (the piece
-    beyond it, the shape before it), moved ``margin`` towards the shape; and their distances.
-    Returns nrm (k, P, 2), off (k, P), dist (k, P) (nrm is 0 where dist is 0)."""
-    lines = shapely.shortest_line(shapes[:, None], pieces[None, :])
-    xy = shapely.get_coordinates(lines.ravel()).reshape(len(shapes), len(pieces), 2, 2)
-    d = xy[:, :, 1] - xy[:, :, 0]
-    dist = np.linalg.norm(d, axis=-1)
-    nrm = d / np.where(dist > 0, dist, 1.0)[..., None]
-    return nrm, np.sum(nrm * xy[:, :, 1], axis=-1) - margin, dist
-
-
 def separating_region(env: Environment, shape: Polygon, margin: float = _MARGIN
                       ) -> tuple[np.ndarray, np.ndarray] | None:
     """A convex free region that contains the convex polygon ``shape``, or None if it collides.
@@ -571,13 +557,17 @@ def separating_region(env: Environment, shape: Polygon, margin: float = _MARGIN
     """
     if not env.workspace_box.covers(shape):
         return None
-    A, b = workspace_halfspaces(env)
-    pieces = np.array(obstacle_pieces(env), dtype=object)
-    if len(pieces):
-        if shapely.intersects(shape, pieces).any():
+    Aw, bw = workspace_halfspaces(env)
+    A, b = list(Aw), list(bw)
+    for piece in obstacle_pieces(env):
+        if shape.intersects(piece):
             return None
-        nrm, off, _ = _halfplanes_beyond(np.array([shape], dtype=object), pieces, margin)
-        A, b = np.vstack([A, nrm[0]]), np.concatenate([b, off[0]])
+        p_shape, p_obst = np.asarray(shapely.shortest_line(shape, piece).coords)
+        nrm = p_obst - p_shape
+        nrm /= np.linalg.norm(nrm)
+        A.append(nrm)
+        b.append(float(nrm @ p_obst) - margin)
+    A, b = np.array(A), np.array(b)
     poly = region_polygon(A, b)
     if poly.is_empty:
         return None
@@ -648,8 +638,14 @@ def segment_separating_regions(env: Environment, verts: np.ndarray, pieces_per_s
         return RegionSet(A, tuple(walls_b.copy() for _ in range(T)), 0.0, 0.0, 0.0, n_iris=0), ok
     pairs = np.concatenate([verts[:-1], verts[1:]], axis=1)  # (T, 2k, 2)
     hulls = shapely.convex_hull(shapely.multipoints(pairs))
-    nrm, off, dist = _halfplanes_beyond(hulls, pieces, margin)
-    ok = ~(dist <= 1e-12).any(axis=1)  # touching a piece
+    lines = shapely.shortest_line(hulls[:, None], pieces[None, :])  # (T, P)
+    xy = shapely.get_coordinates(lines.ravel()).reshape(T, len(pieces), 2, 2)
+    d = xy[:, :, 1] - xy[:, :, 0]
+    dist = np.linalg.norm(d, axis=-1)  # (T, P)
+    touching = dist <= 1e-12
+    ok = ~touching.any(axis=1)
+    nrm = d / np.where(dist > 0, dist, 1.0)[..., None]
+    off = np.sum(nrm * xy[:, :, 1], axis=-1) - margin
     keep = np.argsort(dist, axis=1)[:, :pieces_per_segment]
     A_out, b_out = [], []
     for t in range(T):

@@ -434,9 +434,6 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     x0 = np.asarray(x0, float)
     feas = feasibility
 
-    def faces_for(regions: RegionSet, seg: np.ndarray) -> int:
-        return face_count(regions, seg, options.face_buckets)
-
     def ocp_for(regions: RegionSet, seg: np.ndarray, weight: float, mu: float, margin: float = 0.0) -> OCP:
         return stage2_ocp(system, weights, x0, goal, tol, modes, regions, seg, weight, mu, options.face_buckets,
                           margin)
@@ -549,7 +546,7 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         # the barrier keeps the swept footprint inside and implied_free holds near walls), but
         # never so far that the current trajectory leaves it: the barrier needs a strictly
         # feasible start, and the next run can take the rest
-        F = faces_for(full, np.arange(T))
+        F = face_count(full, np.arange(T), options.face_buckets)
         rows = full.padded(np.arange(T), F)
         slack = segment_slack(rows[:, :2 * F].reshape(T, F, 2), rows[:, 2 * F:], xs)
         want = clearance + 2 * sagitta(xs) + 1e-9

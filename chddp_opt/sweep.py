@@ -104,6 +104,7 @@ from typing import Any, Callable, Iterable, Sequence
 import numpy as np
 
 from .files import jsonable
+from .threads import one_thread_per_solve
 
 __all__ = ["Sweep", "Job", "SweepError", "SweepReport", "load_sweep", "parse_sweep", "run_job", "run_sweep",
            "read_table", "run_jobs", "warm_worker", "WarmWorker", "summarise", "format_summary", "add_parser", "run",
@@ -204,11 +205,10 @@ class Sweep:
 
     def jobs(self) -> list[Job]:
         """All jobs, problem-major: problem x parameters x method x seed."""
+        from .compiled import iris_cache
         from .pipeline import SolveOptions
 
         out = []
-        from .compiled import iris_cache
-
         base_options = SolveOptions(cache_dir=iris_cache())
         for shown, _resolved, problem in self.problems:
             for point in self.grid():
@@ -645,7 +645,7 @@ def WarmWorker(variants: Sequence[tuple[str, dict, float]]):
                 pc = getattr(worker, "periodic_callbacks", {}).get(name)
                 if pc is not None:
                     pc.stop()
-            os.environ["CHDDP_THREADS"] = "1"  # the worker's threads share the cores already
+            one_thread_per_solve()  # the worker's threads share the cores already
             warm_worker(self.variants)
 
     return _WarmWorker(variants)
@@ -830,7 +830,7 @@ class _Lock:
 def _worker_main(conn, variants) -> None:
     """A local worker process: warm once, then run jobs from the pipe until it closes."""
     warnings.simplefilter("ignore")
-    os.environ["CHDDP_THREADS"] = "1"  # the processes share the cores; a solve needs no threads
+    one_thread_per_solve()  # the processes share the cores
     try:
         warm_worker(variants)
     except Exception:  # warming is an optimisation; jobs report their own errors

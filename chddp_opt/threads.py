@@ -14,11 +14,12 @@ and the interruption is raised again: nothing is left half-built.
 
 from __future__ import annotations
 
+import os
 import threading
 from collections import deque
 from collections.abc import Callable
 
-__all__ = ["Cancelled", "SYMBOLIC_LOCK", "lazy", "on_caller", "run_all"]
+__all__ = ["Cancelled", "SYMBOLIC_LOCK", "lazy", "on_caller", "one_thread_per_solve", "run_all"]
 
 
 class lazy:  # noqa: N801 - used like functools.cached_property
@@ -27,7 +28,7 @@ class lazy:  # noqa: N801 - used like functools.cached_property
     to compile something) would block the calling thread reading another instance's, a
     deadlock. Here two threads may both compute a value (pure: the same value); ``lock``: hold
     this lock while computing (for values built with CasADi's symbolic layer, which is not
-    thread-safe)."""
+    thread-safe, or computed in shared work buffers)."""
 
     def __init__(self, fn: Callable | None = None, *, lock=None):
         self.fn, self.lock, self.name = fn, lock, getattr(fn, "__name__", None)
@@ -51,6 +52,12 @@ class lazy:  # noqa: N801 - used like functools.cached_property
                 value = self.fn(obj)
         obj.__dict__[self.name] = value
         return value
+
+
+def one_thread_per_solve() -> None:
+    """Solves in this process run on one thread (``CHDDP_THREADS=1``): for the worker processes
+    of batch runs, which share the cores already."""
+    os.environ["CHDDP_THREADS"] = "1"
 
 
 class Cancelled(Exception):
@@ -91,13 +98,10 @@ class _Pool:
 
     def run(self, item) -> None:
         batch, i = item
-        try:
+        try:  # only workers run jobs: whatever a job raises (SystemExit too) is the batch's run_all's to raise
             batch.results[i] = batch.jobs[i]()
-        except Exception as e:  # noqa: BLE001 - raised by the batch's run_all
+        except BaseException as e:  # noqa: BLE001 - a worker that died would leave the batch unfinished
             batch.errors[i] = e
-        except BaseException as e:  # an interruption (calling thread): raised now, through run_all
-            batch.errors[i] = e
-            raise
         finally:
             with self.cond:
                 batch.left -= 1

@@ -244,7 +244,9 @@ def test_a_table_read_while_a_sweep_rewrites_it_is_one_whole_version(folder, csv
     writer = threading.Thread(target=rewrite)
     writer.start()
     try:
-        for _ in range(150):
+        reads, deadline = 0, time.time() + 60
+        while reads < 150 or (len(seen) < 2 and time.time() < deadline):  # until it saw a rewrite
+            reads += 1
             try:
                 got = sw.read_table(out, csv)
             except sw.SweepError as e:

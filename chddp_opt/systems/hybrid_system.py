@@ -152,7 +152,10 @@ class HybridSystem:
     def _mapped(self, kind: str, T: int) -> ca.Function:
         """The step over T knots ("all": every mode, ``map``; "rollout": ``mapaccum``), built once
         per T under a lock (CasADi's symbolic layer is not thread-safe; the pipeline solves on
-        several threads)."""
+        several threads); hits are read without it."""
+        hit = self.__dict__.get("_maps", {}).get((kind, T))
+        if hit is not None:
+            return hit
         with _LOCK:
             cache = self.__dict__.setdefault("_maps", {})
             if (kind, T) not in cache:
