@@ -408,8 +408,6 @@ def compute_regions(
     region no longer grows with the number of obstacles. With at most LOCAL_PIECES pieces IRIS
     gets every piece, as before.
     """
-    from pydrake.geometry.optimization import HPolyhedron, Iris, IrisOptions, VPolytope
-
     if inflation < 0:
         raise ValueError(f"inflation: must be >= 0, got {inflation}")
     path = None
@@ -420,6 +418,8 @@ def compute_regions(
             got = _load(path)
             if got is not None:
                 return got
+
+    from pydrake.geometry.optimization import HPolyhedron, Iris, IrisOptions, VPolytope  # ~0.1 s: cache misses only
 
     t0 = time.perf_counter()
     free = env.free_space(inflation)
