@@ -166,6 +166,12 @@ class Environment:
             self._cache["tree"] = shapely.STRtree(list(self.obstacles))
         return self._cache["tree"]
 
+    def _bounds(self) -> np.ndarray:
+        """(N, 4) bounding boxes (xmin, ymin, xmax, ymax) of the obstacles."""
+        if "bounds" not in self._cache:
+            self._cache["bounds"] = shapely.bounds(np.array(self.obstacles, dtype=object)).reshape(-1, 4)
+        return self._cache["bounds"]
+
     def _prepared_obstacles(self) -> np.ndarray:
         if "prep" not in self._cache:
             arr = np.array(self.obstacles, dtype=object)
@@ -270,6 +276,22 @@ def _depths(env: Environment, verts: np.ndarray, placed: np.ndarray) -> np.ndarr
     return best
 
 
+def _near_obstacles(env: Environment, pts: np.ndarray) -> np.ndarray:
+    """(M,) bool: the point sets pts (M, k, 2) whose bounding box meets (or touches) an obstacle's.
+
+    Only those can intersect an obstacle, and the spatial tree's query tests the same boxes
+    first, so querying just these gives the same hits without building the other geometries."""
+    lo, hi = pts.min(axis=1), pts.max(axis=1)
+    ob = env._bounds()
+    out = np.zeros(len(pts), dtype=bool)
+    step = max(1, 2_000_000 // max(1, len(ob)))  # bounded (M, N) temporaries
+    for a in range(0, len(pts), step):
+        l, h = lo[a:a + step, None], hi[a:a + step, None]
+        out[a:a + step] = np.any((l[..., 0] <= ob[:, 2]) & (h[..., 0] >= ob[:, 0])
+                                 & (l[..., 1] <= ob[:, 3]) & (h[..., 1] >= ob[:, 1]), axis=1)
+    return out
+
+
 def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.ndarray,
                      clearance: bool = True) -> CollisionReport:
     """Exact collision check of a trajectory.
@@ -296,10 +318,10 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
 
     # -- placements at the poses
     verts = place_footprint(footprint, poses)                      # (N, k, 2)
-    if footprint is None:
-        placed = shapely.points(verts[:, 0, :])
-    else:
-        placed = shapely.polygons(verts)
+
+    def shapes(v: np.ndarray) -> np.ndarray:
+        return shapely.points(v[:, 0, :]) if footprint is None else shapely.polygons(v)
+
     # workspace clearance of a (convex or not) polygon inside a box is attained at a vertex
     ws_clear = np.min(np.minimum.reduce([verts[..., 0] - x0, x1 - verts[..., 0],
                                          verts[..., 1] - y0, y1 - verts[..., 1]]), axis=1)  # (N,)
@@ -307,10 +329,14 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
     obs_clear = np.full(n, math.inf)
     if has_obs:
         if clearance:
+            placed = shapes(verts)
             idx, dist = tree.query_nearest(placed, return_distance=True, all_matches=False)
             np.minimum.at(obs_clear, idx[0], dist)
-        hit = tree.query(placed, predicate="intersects")
-        pose_bad[hit[0]] = True
+            hit = tree.query(placed, predicate="intersects")[0]
+        else:
+            near = np.flatnonzero(_near_obstacles(env, verts))
+            hit = near[tree.query(shapes(verts[near]), predicate="intersects")[0]]
+        pose_bad[hit] = True
     if not clearance and np.any(pose_bad):
         return CollisionReport(False, math.nan, None)
 
@@ -328,21 +354,15 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
         d[:, 2] = dth
         p0 = poses[step_of] + s0[:, None] * d[step_of]
         p1 = poses[step_of] + s1[:, None] * d[step_of]
-        v0 = place_footprint(footprint, p0)
-        v1 = place_footprint(footprint, p1)
-        if footprint is None:
-            swept = shapely.linestrings(np.concatenate([v0, v1], axis=1))
-        else:
-            swept = shapely.convex_hull(shapely.multipoints(np.concatenate([v0, v1], axis=1)))
+        vv = np.concatenate([place_footprint(footprint, p0), place_footprint(footprint, p1)], axis=1)
         # the sweep stays in the (convex) box iff all the hull's points do
-        vv = np.concatenate([v0, v1], axis=1)
-        out_ws = np.min(np.minimum.reduce([vv[..., 0] - x0, x1 - vv[..., 0],
-                                           vv[..., 1] - y0, y1 - vv[..., 1]]), axis=1) < 0.0
-        bad_sub = out_ws
+        bad_sub = np.min(np.minimum.reduce([vv[..., 0] - x0, x1 - vv[..., 0],
+                                            vv[..., 1] - y0, y1 - vv[..., 1]]), axis=1) < 0.0
         if has_obs:
-            hit = tree.query(swept, predicate="intersects")
-            bad_sub = bad_sub.copy()
-            bad_sub[hit[0]] = True
+            near = np.flatnonzero(_near_obstacles(env, vv))  # a hull's box is its points' box
+            swept = (shapely.linestrings(vv[near]) if footprint is None
+                     else shapely.convex_hull(shapely.multipoints(vv[near])))
+            bad_sub[near[tree.query(swept, predicate="intersects")[0]]] = True
         bad_steps = np.unique(step_of[bad_sub])
         sweep_bad[bad_steps + 1] = True
 
@@ -355,5 +375,5 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
     first = int(np.argmax(bad))
     bi = np.flatnonzero(pose_bad)
     if len(bi):
-        clear[bi] = np.minimum(clear[bi], -_depths(env, verts[bi], placed[bi]))
+        clear[bi] = np.minimum(clear[bi], -_depths(env, verts[bi], shapes(verts[bi])))
     return CollisionReport(False, float(min(np.min(clear), 0.0)), first)

@@ -162,6 +162,39 @@ def test_verdict_without_clearance_is_the_full_checks(env, footprint):
     assert not check_trajectory(env, footprint, across, clearance=False).collision_free
 
 
+def test_cluttered_walks_agree_with_every_hull_against_every_obstacle():
+    """Among 40 obstacles (the check queries only geometries whose box meets an obstacle's box),
+    translating walks get the verdict and first collision of testing each step's swept hull
+    against each obstacle directly; a footprint touching an obstacle edge to edge collides."""
+    rng = np.random.default_rng(5)
+    corners = rng.uniform(0.5, 19, size=(40, 2))
+    env = Environment.from_lists([[0, 0], [20, 20]], [[c, c + [0.6, 0], c + [0.6, 0.6], c + [0, 0.6]]
+                                                      for c in corners])
+    seen = set()
+    for _ in range(80):
+        start = np.array([rng.uniform(1, 19), rng.uniform(1, 19), rng.uniform(-3, 3)])
+        steps = rng.normal(scale=0.2, size=(rng.integers(2, 30), 2))
+        poses = np.column_stack([start[:2] + np.cumsum(steps, axis=0), np.full(len(steps), start[2])])
+        v = place_footprint(SQUARE, poses)
+        bad = [not env.workspace_box.covers(shapely.Polygon(v[0]))
+               or any(shapely.Polygon(v[0]).intersects(o) for o in env.obstacles)]
+        for a, b in zip(v[:-1], v[1:]):
+            hull = shapely.MultiPoint(np.vstack([a, b])).convex_hull
+            bad.append(not env.workspace_box.covers(hull) or any(hull.intersects(o) for o in env.obstacles))
+        rep = check_trajectory(env, SQUARE, poses)
+        assert rep.collision_free == (not any(bad))
+        assert rep.first_collision == (int(np.argmax(bad)) if any(bad) else None)
+        assert check_trajectory(env, SQUARE, poses, clearance=False).collision_free == (not any(bad))
+        seen.add(rep.collision_free)
+    assert seen == {True, False}
+    c = corners[0]
+    touching = np.array([[c[0] - 0.25, c[1] + 0.3, 0.0]])  # the square's right edge on the obstacle's left edge
+    for clearance in (True, False):
+        assert not check_trajectory(env, SQUARE, touching, clearance=clearance).collision_free
+        assert not check_trajectory(env, SQUARE, np.vstack([touching - [1, 0, 0], touching]),
+                                    clearance=clearance).collision_free
+
+
 def test_rotating_200_poses_agree_with_dense_shapely(env):
     """A fast rotation needs sub-steps: the sweep check agrees with a dense shapely sampling."""
     t = np.linspace(0, 1, 200)
