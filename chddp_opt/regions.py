@@ -51,6 +51,7 @@ __all__ = [
 
 TOL = 1e-9
 _MARGIN = 1e-7  # regions keep this distance from the inflated obstacles (IRIS is ~1e-6 accurate)
+_EXTRA_CANDIDATES = 4  # segment_separating_regions: pieces beyond the k nearest given exact distances first
 _CACHE_VERSION = "regions-v2"  # v2: nearest pieces first in clutter (LOCAL_PIECES)
 
 
@@ -638,22 +639,61 @@ def segment_separating_regions(env: Environment, verts: np.ndarray, pieces_per_s
         return RegionSet(A, tuple(walls_b.copy() for _ in range(T)), 0.0, 0.0, 0.0, n_iris=0), ok
     pairs = np.concatenate([verts[:-1], verts[1:]], axis=1)  # (T, 2k, 2)
     hulls = shapely.convex_hull(shapely.multipoints(pairs))
-    lines = shapely.shortest_line(hulls[:, None], pieces[None, :])  # (T, P)
-    xy = shapely.get_coordinates(lines.ravel()).reshape(T, len(pieces), 2, 2)
+    k = pieces_per_segment
+    nrm, off = np.zeros((T, k, 2)), np.zeros((T, k))
+    full = np.ones(T, bool)  # rows that need every piece's distance
+    if len(pieces) > k + _EXTRA_CANDIDATES:
+        # the nearest pieces by bounding-box distance (a lower bound on the distance) first; a row
+        # is settled when its k + 1 nearest of those are distinct and nearer than every other
+        # piece's bound: then its k nearest pieces, in order, are what sorting all gives
+        lb = _box_distances(pairs, shapely.bounds(pieces)) * (1 - 1e-9) - 1e-12
+        cand = np.argpartition(lb, k + _EXTRA_CANDIDATES - 1, axis=1)[:, :k + _EXTRA_CANDIDATES]
+        rest = np.ones_like(lb, bool)
+        np.put_along_axis(rest, cand, False, axis=1)
+        bound = np.min(np.where(rest, lb, np.inf), axis=1)
+        d_c, nrm_c, off_c = _nearest_lines(hulls[:, None], pieces[cand], margin)
+        order = np.argsort(d_c, axis=1)
+        ds = np.take_along_axis(d_c, order, axis=1)[:, :k + 1]
+        full = ~(np.all(np.diff(ds, axis=1) > 0, axis=1) & (ds[:, -1] < bound) & (bound > 1e-12))
+        j = order[:, :k]
+        nrm, off = np.take_along_axis(nrm_c, j[..., None], axis=1), np.take_along_axis(off_c, j, axis=1)
+        ok = ds[:, 0] > 1e-12
+    rows = np.flatnonzero(full)
+    if len(rows):
+        dist, n_f, o_f = _nearest_lines(hulls[rows, None], pieces[None, :], margin)  # (R, P)
+        ok[rows] = ~(dist <= 1e-12).any(axis=1)
+        keep = np.argsort(dist, axis=1)[:, :k]
+        if keep.shape[1] < k:  # fewer pieces than k: every piece
+            nrm, off = np.zeros((T, keep.shape[1], 2)), np.zeros((T, keep.shape[1]))
+        nrm[rows] = np.take_along_axis(n_f, keep[..., None], axis=1)
+        off[rows] = np.take_along_axis(o_f, keep, axis=1)
+    # rows of two read-only stacks; where the hull touches a piece the walls alone
+    A_all = np.concatenate([np.broadcast_to(walls_A, (T, 4, 2)), nrm], axis=1)
+    b_all = np.concatenate([np.broadcast_to(walls_b, (T, 4)), off], axis=1)
+    A_all.setflags(write=False)
+    b_all.setflags(write=False)
+    A_out = tuple(A_all[t] if ok[t] else A_all[t, :4] for t in range(T))
+    b_out = tuple(b_all[t] if ok[t] else b_all[t, :4] for t in range(T))
+    return RegionSet(A_out, b_out, 0.0, 0.0, 0.0, n_iris=0), ok
+
+
+def _nearest_lines(hulls: np.ndarray, pieces: np.ndarray, margin: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Distance (R, C), unit normal (R, C, 2) from hull to piece and offset (R, C) of the
+    half-plane through the piece's nearest point, for hulls and pieces broadcast to (R, C)."""
+    lines = shapely.shortest_line(hulls, pieces)
+    R, C = lines.shape
+    xy = shapely.get_coordinates(lines.ravel()).reshape(R, C, 2, 2)
     d = xy[:, :, 1] - xy[:, :, 0]
-    dist = np.linalg.norm(d, axis=-1)  # (T, P)
-    touching = dist <= 1e-12
-    ok = ~touching.any(axis=1)
+    dist = np.linalg.norm(d, axis=-1)
     nrm = d / np.where(dist > 0, dist, 1.0)[..., None]
-    off = np.sum(nrm * xy[:, :, 1], axis=-1) - margin
-    keep = np.argsort(dist, axis=1)[:, :pieces_per_segment]
-    A_out, b_out = [], []
-    for t in range(T):
-        if not ok[t]:
-            A_out.append(walls_A.copy())
-            b_out.append(walls_b.copy())
-            continue
-        j = keep[t]
-        A_out.append(np.vstack([walls_A, nrm[t, j]]))
-        b_out.append(np.concatenate([walls_b, off[t, j]]))
-    return RegionSet(tuple(A_out), tuple(b_out), 0.0, 0.0, 0.0, n_iris=0), ok
+    return dist, nrm, np.sum(nrm * xy[:, :, 1], axis=-1) - margin
+
+
+def _box_distances(pts: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """(M, P) distance between the bounding box of each point set pts (M, k, 2) and each box
+    bounds (P, 4) = (xmin, ymin, xmax, ymax): at most the distance between what they hold."""
+    lo, hi = pts.min(axis=1)[:, None], pts.max(axis=1)[:, None]
+    dx = np.maximum(0.0, np.maximum(bounds[:, 0] - hi[..., 0], lo[..., 0] - bounds[:, 2]))
+    dy = np.maximum(0.0, np.maximum(bounds[:, 1] - hi[..., 1], lo[..., 1] - bounds[:, 3]))
+    return np.hypot(dx, dy)

@@ -209,3 +209,62 @@ def test_nearest_padded_and_extended():
     big = reg.extended([np.array([[1.0, 0.0], [-1.0, 0.0], [0.0, 1.0], [0.0, -1.0]])], [np.array([5.0, -4.0, 1.0, 0.0])])
     assert len(big) == 3 and big.n_iris == 2 and len(reg) == 2
     assert big.vertex_membership(np.array([[[4.5, 0.5]]])).tolist() == [[False, False, True]]
+
+
+@pytest.mark.parametrize("layout", ["random", "grid", "bars"])
+def test_segment_regions_use_the_nearest_pieces_in_order(layout):
+    """segment_separating_regions among 64 squares (it measures exact distances only to the pieces
+    nearest by bounding box, and to all where that cannot settle the k nearest): each region is the
+    walls plus the half-planes of the k pieces nearest the segment's hull, nearest first, each
+    through that piece's nearest point, normal to the nearest-point segment (exact geometry, one
+    shapely query per piece); on a symmetric grid, with equal distances, the k distances held are
+    the k smallest."""
+    from chddp_opt.regions import segment_separating_regions, workspace_halfspaces
+
+    rng = np.random.default_rng(2)
+    if layout == "grid":
+        corners = np.array([[x, y] for x in np.arange(1.0, 17, 2) for y in np.arange(1.0, 17, 2)])
+        poses = np.column_stack([np.arange(120) / 8 + 1.5, np.full(120, 2.25), np.zeros(120)])  # between rows
+    else:
+        corners = rng.uniform(0.5, 16, size=(64, 2))
+        poses = np.array([8.0, 8.0, 0.0]) + np.cumsum(rng.normal(scale=[0.1, 0.1, 0.05], size=(120, 3)), axis=0)
+    shape = np.array([[0, 0], [0.5, 0], [0.5, 0.5], [0, 0.5]])
+    polys = [c + shape for c in corners]
+    if layout == "bars":  # thin diagonal bars above and below a corridor: boxes reach nearer than the bars
+        bar = np.array([[0, 0], [0.1, 0], [1.6, 1.5], [1.5, 1.5]])
+        x, y = rng.uniform(0.5, 15, 64), rng.uniform(0.25, 4, 64)
+        polys = [[cx, 8.5 + cy] + bar if i % 2 else [cx, 8.5 - cy] + bar * [1, -1]
+                 for i, (cx, cy) in enumerate(zip(x, y))]
+        poses = np.column_stack([np.linspace(1.5, 15.5, 120), np.full(120, 8.5), np.zeros(120)])
+    env = Environment.from_lists([[0, 0], [17, 17]], polys)
+    pieces = [shapely.Polygon(np.asarray(o.exterior.coords)) for o in env.obstacles]
+    # (dyadic sizes: between two grid rows the distances up and down are exactly equal)
+    verts = place_footprint(np.array([[-0.25, -0.125], [0.25, -0.125], [0.25, 0.125], [-0.25, 0.125]]), poses)
+    k = 6
+    regions, ok = segment_separating_regions(env, verts, k)
+    walls_A, walls_b = workspace_halfspaces(env)
+    held = 0
+    for t in range(len(verts) - 1):
+        hull = shapely.MultiPoint(np.vstack([verts[t], verts[t + 1]])).convex_hull
+        lines = shapely.get_coordinates(shapely.shortest_line(hull, pieces)).reshape(-1, 2, 2)
+        dist = np.linalg.norm(lines[:, 1] - lines[:, 0], axis=-1)
+        assert ok[t] == (dist.min() > 1e-12)
+        if not ok[t]:
+            continue
+        A, b = regions.A[t], regions.b[t]
+        assert len(A) == 4 + k
+        np.testing.assert_array_equal(A[:4], walls_A)
+        np.testing.assert_array_equal(b[:4], walls_b)
+        planes = [((q - p) / d, (q - p) @ q / d - 1e-7) for (p, q), d in zip(lines, dist)]
+        got = []  # the distance of the piece each row is the half-plane of
+        for a_r, b_r in zip(A[4:], b[4:]):
+            match = [j for j, (nj, oj) in enumerate(planes) if np.allclose(a_r, nj, atol=1e-12)
+                     and abs(b_r - oj) <= 1e-9]
+            assert match, f"segment {t}: a row that is no piece's half-plane"
+            got.append(dist[match[0]])
+        assert got == pytest.approx(np.sort(dist)[:k], abs=1e-12)  # the k nearest, nearest first
+        # equal distances in the order sorting all of them gives
+        np.testing.assert_array_equal(A[4:], [planes[j][0] for j in np.argsort(dist)[:k]])
+        assert np.all(np.asarray(hull.exterior.coords) @ A.T <= b + 1e-9)
+        held += 1
+    assert held >= 40
