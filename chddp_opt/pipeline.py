@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import math
 import os
+import threading
 import time
 from dataclasses import dataclass, replace
 
@@ -553,6 +554,10 @@ def _carry_controls(us: np.ndarray, old: np.ndarray, new: np.ndarray) -> np.ndar
     return us
 
 
+class _Stale(Exception):
+    """Ends a speculative merge trial whose result will not be read."""
+
+
 def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageRecord]:
     """The mode-sequence search after stage 2, from a solved candidate.
 
@@ -569,20 +574,38 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
 
-    def trial(current: Candidate, modes: np.ndarray) -> tuple[int, Stage2Result] | None:
-        if ctx.expired():
+    def trial(current: Candidate, modes: np.ndarray, stale: threading.Event, later: list
+              ) -> tuple[int, Stage2Result, Score | None] | None:
+        """Stage 2 with the merged modes, or None (time limit, or ``stale``: a trial before it
+        succeeded, so its result would not be read). A success makes the ``later`` ones stale."""
+        if ctx.expired() or stale.is_set():
             return None
-        us0 = _carry_controls(current.us, current.modes, modes)
-        _, us_t, tr = track(system, x0, goal, tol, current.xs, modes, us0, opts.stage1)
-        feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
-        s2 = solve_stage2(system, x0, goal, tol, modes, us_t, current.xs, feas, opts.stage2, opts.weights,
-                          guide=current.stage2.segment_regions, deadline=ctx.deadline)
-        return tr.iterations + s2.record.iterations, s2
+
+        def check(_info) -> None:  # every DDP iteration
+            if stale.is_set():
+                raise _Stale
+
+        o1 = replace(opts.stage1, ddp=replace(opts.stage1.ddp, callbacks=opts.stage1.ddp.callbacks + (check,)))
+        o2 = replace(opts.stage2, ddp=replace(opts.stage2.ddp, callbacks=opts.stage2.ddp.callbacks + (check,)))
+        try:
+            us0 = _carry_controls(current.us, current.modes, modes)
+            _, us_t, tr = track(system, x0, goal, tol, current.xs, modes, us0, o1)
+            feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
+            s2 = solve_stage2(system, x0, goal, tol, modes, us_t, current.xs, feas, o2, opts.weights,
+                              guide=current.stage2.segment_regions, deadline=ctx.deadline)
+        except _Stale:
+            return None
+        sc = None if s2.ddp is None else ctx.score(s2.ddp.ws, modes)
+        if sc is not None and sc.success:
+            for e in later:
+                e.set()
+        return tr.iterations + s2.record.iterations, s2, sc
 
     # Speculative: the trials of the next lengths run side by side from the current plan, as if
     # each before them fails (most do); they are read in order, and after a success the rest
-    # are run again from the new plan. A trial is pure in its arguments, so the plans and the
-    # record are those of trying one length after another.
+    # are run again from the new plan (the ones still running stop at their next DDP
+    # iteration: nothing would read them). A trial is pure in its arguments, so the plans and
+    # the record are those of trying one length after another.
     current, plans, tried, iterations = cand, [], [], 0
     lengths = list(opts.modes_min_lengths)
     while lengths:
@@ -592,7 +615,9 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
             if not np.array_equal(modes, current.modes) and not any(np.array_equal(modes, d) for d in distinct):
                 distinct.append(modes)
         distinct = distinct[:ctx.options.threads]
-        done = run_all(ctx, [lambda cur=current, md=md: trial(cur, md) for md in distinct])
+        stale = [threading.Event() for _ in distinct]
+        done = run_all(ctx, [lambda cur=current, md=md, i=i: trial(cur, md, stale[i], stale[i + 1:])
+                             for i, md in enumerate(distinct)])
         read = 0
         for L, modes in zip(lengths, merged):
             if np.array_equal(modes, current.modes):
@@ -602,12 +627,12 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
             if j is None or done[j] is None:  # not run yet (beyond this batch) or the time limit
                 break
             read += 1
-            its, s2 = done[j]
+            its, s2, sc = done[j]
             iterations += its
             tried.append(int(L))
             if s2.ddp is None:
                 continue
-            c = replace(current, stage2=s2, us=s2.ddp.ws, modes=modes, score=ctx.score(s2.ddp.ws, modes),
+            c = replace(current, stage2=s2, us=s2.ddp.ws, modes=modes, score=sc,
                         origin="stage 2", note=f"{cand.note}; merged runs shorter than {L} knots".lstrip("; "))
             if c.success:
                 plans.append(c)
