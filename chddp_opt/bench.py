@@ -556,7 +556,11 @@ LINE_SEARCHES = {
 def stage2_calls(paths=None, options=None) -> list[tuple[str, tuple, dict]]:
     """The stage-2 solves the pipeline makes on each problem (default: the shipped box problems),
     captured as (problem name, (), arguments by name) of :func:`chddp_opt.stage2.solve_stage2`
-    (its deadline dropped), so that stage 2 can be re-run alone on the same inputs."""
+    (its deadline dropped), so that stage 2 can be re-run alone on the same inputs. The pipeline
+    runs on one thread here: the same plans, and no speculative merge trial that a success
+    before it cut short (on threads which of those start depends on timing)."""
+    from dataclasses import replace
+
     from . import pipeline
     from .problem import load_problem
 
@@ -576,7 +580,7 @@ def stage2_calls(paths=None, options=None) -> list[tuple[str, tuple, dict]]:
 
         pipeline.solve_stage2 = spy
         try:
-            pipeline.solve(problem, options or pipeline.SolveOptions())
+            pipeline.solve(problem, replace(options or pipeline.SolveOptions(), workers=1))
         finally:
             pipeline.solve_stage2 = real
     return calls
