@@ -44,7 +44,7 @@ from pathlib import Path
 from typing import Iterator
 
 from . import METHODS
-from .files import new_file_mode, write_json_atomic
+from .files import write_json_atomic
 
 EXIT_SOLVED, EXIT_NO_SOLUTION, EXIT_BAD_INPUT, EXIT_INTERNAL = 0, 1, 2, 3
 EXIT_SIGINT, EXIT_SIGTERM = 130, 143
@@ -359,7 +359,6 @@ def _check_out(out: Path, args) -> str | None:
 
 def _write_outputs(out: Path, problem, result, args) -> None:
     """Figures, then result.json, each complete or absent; raises _BadOutput on an OSError."""
-    mode = new_file_mode()
     try:
         out.mkdir(parents=True, exist_ok=True)
         _sweep_staging(out)
@@ -377,9 +376,7 @@ def _write_outputs(out: Path, problem, result, args) -> None:
             if "animate" in wanted:
                 _animate(problem, result, staging / FIGURES["animate"])
                 files.append(FIGURES["animate"])
-        write_json_atomic(staging / "result.json", result.to_json())
-        for name in files + ["result.json"]:
-            os.chmod(staging / name, mode)
+        write_json_atomic(staging / "result.json", result.to_json())  # each with a new file's mode
         for name in wanted:  # a figure of an earlier run must not sit beside this result
             stale = out / FIGURES[name]
             if FIGURES[name] not in files and stale.is_file():

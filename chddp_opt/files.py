@@ -7,13 +7,15 @@ import enum
 import json
 import math
 import os
-import tempfile
+import secrets
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-__all__ = ["jsonable", "number", "new_file_mode", "write_text_atomic", "write_json_atomic"]
+__all__ = ["atomic_path", "jsonable", "number", "write_text_atomic", "write_json_atomic"]
 
 
 def number(v) -> float | None:
@@ -42,31 +44,38 @@ def jsonable(v: Any) -> Any:
     return v
 
 
-def new_file_mode() -> int:
-    """Permissions of a new file as ``open`` would give it: 0644 less the umask (0644 under
-    umask 022)."""
-    mask = os.umask(0)
-    os.umask(mask)
-    return 0o644 & ~mask
+@contextmanager
+def atomic_path(path: str | os.PathLike, mode: int | None = None) -> Iterator[Path]:
+    """A new empty file next to ``path`` to write, renamed over ``path`` when the block ends
+    (removed if it raises): a reader sees the old file or the whole new one, never half of it.
+
+    The file gets the permissions ``open`` gives a new file (0644 less the umask, which the
+    kernel applies: nothing here changes the process umask, which threads share), or exactly
+    ``mode``."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        # hidden, and ending as path does (Pillow and others read the format from the suffix)
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}{path.suffix or '.tmp'}"
+        try:
+            os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
+            break
+        except FileExistsError:  # a name another writer just took
+            continue
+    try:
+        if mode is not None:
+            os.chmod(tmp, mode)
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
 
 
 def write_text_atomic(path: str | os.PathLike, text: str, mode: int | None = None) -> None:
-    """Write ``text`` so that a reader sees the old file or the whole new one, never half of it
-    (a temporary file in the same folder, renamed over ``path``); ``mode``: its permissions
-    (default :func:`new_file_mode`; mkstemp alone would create 0600)."""
-    mode = new_file_mode() if mode is None else mode
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            f.write(text)
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Write ``text`` whole or not at all (:func:`atomic_path`; ``mode``: its permissions)."""
+    with atomic_path(path, mode) as tmp:
+        tmp.write_text(text, encoding="utf-8")
 
 
 def write_json_atomic(path: str | os.PathLike, data: Any, mode: int | None = None) -> None:

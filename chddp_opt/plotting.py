@@ -10,9 +10,7 @@ users can rely on them; modes use matplotlib's ``tab10`` cycle.
 from __future__ import annotations
 
 import os
-import tempfile
 from collections.abc import Callable, Sequence
-from pathlib import Path
 from typing import Any
 
 import matplotlib
@@ -26,6 +24,7 @@ from matplotlib.lines import Line2D  # noqa: E402
 from matplotlib.patches import Polygon as MplPolygon  # noqa: E402
 from matplotlib.patches import Rectangle  # noqa: E402
 
+from .files import atomic_path  # noqa: E402
 from .regions import polytope_vertices  # noqa: E402
 
 __all__ = ["plot_solution", "animate_solution", "plot_history", "plot_rollouts", "plot_scaling",
@@ -76,18 +75,10 @@ def _obstacle_rings(obstacles: Sequence[Any] | None) -> list[np.ndarray]:
 
 
 def _atomic_save(path: str | os.PathLike, write: Callable[[str], None]) -> str:
-    """Call ``write(tmp)`` with a temp file next to ``path``, then move it over ``path``."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.stem}.", suffix=path.suffix or ".tmp")
-    os.close(fd)
-    try:
-        write(tmp)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
+    """Call ``write(tmp)`` with a temporary file next to ``path``, then move it over ``path``
+    (:func:`chddp_opt.files.atomic_path`)."""
+    with atomic_path(path) as tmp:
+        write(str(tmp))
     return str(path)
 
 

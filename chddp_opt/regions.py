@@ -21,7 +21,6 @@ import hashlib
 import json
 import math
 import os
-import tempfile
 import time
 from dataclasses import dataclass, replace
 from pathlib import Path
@@ -32,6 +31,7 @@ from shapely import Polygon
 from shapely.ops import unary_union
 
 from .environment import Environment, place_footprint
+from .files import atomic_path
 from .threads import lazy
 
 __all__ = [
@@ -364,17 +364,9 @@ def _load(path: Path) -> RegionSet | None:
 def _save(path: Path, reg: RegionSet) -> None:
     arrays = {f"A{i}": a for i, a in enumerate(reg.A)}
     arrays.update({f"b{i}": bb for i, bb in enumerate(reg.b)})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz.tmp")
-    os.close(fd)
-    try:
-        with open(tmp, "wb") as f:
-            np.savez(f, n=len(reg.A), coverage=reg.coverage, seconds=reg.seconds,
-                     inflation=reg.inflation, **arrays)
-        os.replace(tmp, path)  # atomic: concurrent runs never read a half-written file
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:  # concurrent runs never read half a file
+        np.savez(f, n=len(reg.A), coverage=reg.coverage, seconds=reg.seconds, inflation=reg.inflation,
+                 **arrays)
 
 
 #: IRIS is given all obstacle pieces up to this many; beyond it (clutter) the nearest ones first,

@@ -92,7 +92,6 @@ import multiprocessing
 import os
 import socket
 import sys
-import tempfile
 import time
 import traceback
 import warnings
@@ -103,7 +102,7 @@ from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
-from .files import jsonable
+from .files import atomic_path, jsonable
 from .threads import one_thread_per_solve
 
 __all__ = ["Sweep", "Job", "SweepError", "SweepReport", "load_sweep", "parse_sweep", "run_job", "run_sweep",
@@ -766,31 +765,23 @@ def write_table(path: Path, rows: list[dict], param_types: dict, csv: bool) -> N
     schema = _schema(rows, param_types)
     cols = {f.name: [_cell(r.get(f.name), f.type) for r in rows] for f in schema}
     table = pa.Table.from_pydict(cols, schema=schema)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    os.close(fd)
-    try:
+    with atomic_path(path, mode=0o644) as tmp:
         if csv:
             import pyarrow.csv as pcsv
 
-            pcsv.write_csv(table, tmp)
+            pcsv.write_csv(table, str(tmp))
         else:
             import pyarrow.parquet as pq
 
-            pq.write_table(table, tmp)
+            pq.write_table(table, str(tmp))
         with open(tmp, "rb+") as f:
             os.fsync(f.fileno())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-        try:  # the rename itself survives a power cut once the folder is synced
-            dfd = os.open(path.parent, os.O_RDONLY)
-            os.fsync(dfd)
-            os.close(dfd)
-        except OSError:
-            pass
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    try:  # the rename itself survives a power cut once the folder is synced
+        dfd = os.open(path.parent, os.O_RDONLY)
+        os.fsync(dfd)
+        os.close(dfd)
+    except OSError:
+        pass
 
 
 class _Lock:
