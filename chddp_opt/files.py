@@ -45,18 +45,18 @@ def jsonable(v: Any) -> Any:
 
 
 @contextmanager
-def atomic_path(path: str | os.PathLike, mode: int | None = None) -> Iterator[Path]:
+def atomic_path(path: str | os.PathLike, mode: int | None = None, suffix: str = ".tmp") -> Iterator[Path]:
     """A new empty file next to ``path`` to write, renamed over ``path`` when the block ends
     (removed if it raises): a reader sees the old file or the whole new one, never half of it.
 
     The file gets the permissions ``open`` gives a new file (0644 less the umask, which the
     kernel applies: nothing here changes the process umask, which threads share), or exactly
-    ``mode``."""
+    ``mode``. Its name is hidden and ends with ``suffix`` (a writer that reads the format from
+    the name needs path's own)."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     while True:
-        # hidden, and ending as path does (Pillow and others read the format from the suffix)
-        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}{path.suffix or '.tmp'}"
+        tmp = path.parent / f".{path.name}.{secrets.token_hex(6)}{suffix}"
         try:
             os.close(os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644))
             break

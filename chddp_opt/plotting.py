@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import os
 from collections.abc import Callable, Sequence
+from pathlib import Path
 from typing import Any
 
 import matplotlib
@@ -77,7 +78,7 @@ def _obstacle_rings(obstacles: Sequence[Any] | None) -> list[np.ndarray]:
 def _atomic_save(path: str | os.PathLike, write: Callable[[str], None]) -> str:
     """Call ``write(tmp)`` with a temporary file next to ``path``, then move it over ``path``
     (:func:`chddp_opt.files.atomic_path`)."""
-    with atomic_path(path) as tmp:
+    with atomic_path(path, suffix=Path(path).suffix or ".tmp") as tmp:  # Pillow reads the format from it
         write(str(tmp))
     return str(path)
 

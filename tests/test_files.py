@@ -36,7 +36,7 @@ def test_new_files_get_what_open_gives_them_and_an_exact_mode_when_asked(tmp_pat
 def test_a_failed_write_keeps_the_old_file_and_leaves_nothing(tmp_path):
     target = tmp_path / "sub" / "figure.gif"
     write_text_atomic(target, "old")
-    with pytest.raises(RuntimeError), atomic_path(target) as tmp:
+    with pytest.raises(RuntimeError), atomic_path(target, suffix=".gif") as tmp:
         assert tmp.parent == target.parent and tmp.name.startswith(".") and tmp.suffix == ".gif"
         tmp.write_text("half")
         raise RuntimeError("writer died")
