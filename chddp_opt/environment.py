@@ -283,11 +283,11 @@ def _near_obstacles(env: Environment, pts: np.ndarray) -> np.ndarray:
     first, so querying just these gives the same hits without building the other geometries."""
     lo, hi = pts.min(axis=1), pts.max(axis=1)
     ob = env._bounds()
-    out = np.zeros(len(pts), dtype=bool)
+    out = ~np.isfinite(pts).all(axis=(1, 2))  # NaN or inf: built and queried, as always (shapely refuses them)
     step = max(1, 2_000_000 // max(1, len(ob)))  # bounded (M, N) temporaries
     for a in range(0, len(pts), step):
         l, h = lo[a:a + step, None], hi[a:a + step, None]
-        out[a:a + step] = np.any((l[..., 0] <= ob[:, 2]) & (h[..., 0] >= ob[:, 0])
+        out[a:a + step] |= np.any((l[..., 0] <= ob[:, 2]) & (h[..., 0] >= ob[:, 0])
                                  & (l[..., 1] <= ob[:, 3]) & (h[..., 1] >= ob[:, 1]), axis=1)
     return out
 

@@ -616,10 +616,12 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
                 distinct.append(modes)
         distinct = distinct[:ctx.options.threads]
         stale = [threading.Event() for _ in distinct]
-        done = run_all(ctx, [lambda cur=current, md=md, i=i: trial(cur, md, stale[i], stale[i + 1:])
-                             for i, md in enumerate(distinct)])
-        for e in stale:  # the trials have ended: their options' checks are no-ops from now on
-            e.clear()  # (bench.stage2_calls replays stage-2 calls with the options they got)
+        try:
+            done = run_all(ctx, [lambda cur=current, md=md, i=i, st=stale: trial(cur, md, st[i], st[i + 1:])
+                                 for i, md in enumerate(distinct)])
+        finally:
+            for e in stale:  # the trials have ended: their options' checks are no-ops from now on
+                e.clear()  # (bench.stage2_calls replays stage-2 calls with the options they got)
         read = 0
         for L, modes in zip(lengths, merged):
             if np.array_equal(modes, current.modes):

@@ -638,7 +638,9 @@ def segment_separating_regions(env: Environment, verts: np.ndarray, pieces_per_s
         # the nearest pieces by bounding-box distance (a lower bound on the distance) first; a row
         # is settled when its k + 1 nearest of those are distinct and nearer than every other
         # piece's bound: then its k nearest pieces, in order, are what sorting all gives
-        lb = _box_distances(pairs, shapely.bounds(pieces)) * (1 - 1e-9) - 1e-12
+        bounds = shapely.bounds(pieces)
+        scale = 1.0 + max(float(np.max(np.abs(pairs))), float(np.max(np.abs(bounds))))
+        lb = _box_distances(pairs, bounds) - 1e-9 * scale  # below shapely's distance by far more than its rounding
         cand = np.argpartition(lb, k + _EXTRA_CANDIDATES - 1, axis=1)[:, :k + _EXTRA_CANDIDATES]
         rest = np.ones_like(lb, bool)
         np.put_along_axis(rest, cand, False, axis=1)

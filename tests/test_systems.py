@@ -244,3 +244,15 @@ def test_make_system_rejects_unknown_parameters():
         make_system("hovercraft")
     with pytest.raises(ValueError, match="width"):
         make_system("box_pushing", {"width": -1.0})
+
+
+@pytest.mark.parametrize("footprint", [[[0.2, 0.0], [-0.2, 0.0]], [[0.2, 0.1], [-0.2, 0.1], [0.0, float("nan")]]])
+def test_a_footprint_that_is_no_polygon_is_refused(footprint):
+    """The exact check and the regions need a polygon (or None for a point)."""
+    import casadi as ca
+
+    from chddp_opt.systems import HybridSystem
+
+    x, u = ca.SX.sym("x", 3), ca.SX.sym("u", 2)
+    with pytest.raises(ValueError, match=r"^footprint: need at least 3 finite vertices"):
+        HybridSystem("bar", x, u, [ca.vertcat(u[0], u[1], 0)], lower=[-1, -1], upper=[1, 1], footprint=footprint)
