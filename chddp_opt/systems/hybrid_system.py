@@ -81,9 +81,11 @@ class HybridSystem:
         lo.flags.writeable = hi.flags.writeable = False
         self.lower, self.upper = lo, hi
         self.footprint = None if footprint is None else np.asarray(footprint, float).reshape(-1, 2)
-        if self.footprint is not None and not (len(self.footprint) >= 3 and np.all(np.isfinite(self.footprint))):
-            raise ValueError(f"footprint: need at least 3 finite vertices (a convex polygon), "
-                             f"got {len(self.footprint)}; None for a point")
+        finite = self.footprint is None or bool(np.all(np.isfinite(self.footprint)))
+        if self.footprint is not None and not (len(self.footprint) >= 3 and finite):
+            what = f"{len(self.footprint)} vertices" + ("" if finite else ", not all finite")
+            raise ValueError(f"footprint: need at least 3 finite vertices (a convex polygon), got {what}; "
+                             f"None for a point")
         self.pose = pose
         if angle_indices is None:
             angle_indices = () if pose[2] is None else (pose[2],)
