@@ -306,8 +306,15 @@ def search_horizon(ctx: Context, seed_path: SeedPath) -> tuple[int, dict, Stage1
         ref = reference_states(system, seed_path.points, x0, goal, T)
         return solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=0.0))
 
+    # on threads the longest horizons start first (they take longest, and started last they leave
+    # one thread finishing alone); on one thread the list's order (what a time limit cuts); the
+    # results are taken in the list's order either way
+    order = sorted(range(len(Ts)), key=lambda i: -Ts[i]) if ctx.options.threads > 1 else list(range(len(Ts)))
+    done: list = [None] * len(Ts)
+    for i, s1 in zip(order, run_all(ctx, [lambda i=i: run(i, Ts[i]) for i in order])):
+        done[i] = s1
     scores, runs = {}, {}
-    for T, s1 in zip(Ts, run_all(ctx, [lambda i=i, T=T: run(i, T) for i, T in enumerate(Ts)])):
+    for T, s1 in zip(Ts, done):
         if s1 is None:
             break
         runs[T] = s1
@@ -762,29 +769,49 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         return int(np.clip(round(T_best * sp.length / max(seeds[0].length, 1e-9)), h.min_steps, h.max_steps))
 
     # the whole portfolio on the shortest seed; on the others plain HDDP and the start that gave
-    # the shortest seed its lowest stage-1 objective. The shortest seed's stage-2 runs and the
-    # other seeds run side by side (their stage 1 needs only that start).
+    # the shortest seed its lowest stage-1 objective. The other seeds' plain runs go beside the
+    # portfolio (they need nothing from it); the shortest seed's stage-2 runs and the rest of the
+    # other seeds run side by side (their stage 1 needs only the winning start).
     # the horizon search's plain stage-1 run at the chosen T is the portfolio's first run
     t, busy = time.perf_counter(), {}
     T0 = horizon(seeds[0])
     known = {(0.0, "uniform"): plain} if plain is not None and T0 == T_best else None
-    ref0, entries0 = stage1_portfolio(ctx, seeds[0], T0, work=busy, known=known)
+    plain_start = (0.0, "uniform")
+
+    def plain_run(k: int, sp: SeedPath) -> tuple[dict, dict] | None:
+        if expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
+            return None
+        work = {}
+        _, entries = stage1_portfolio(ctx, sp, horizon(sp), starts=[plain_start], work=work)
+        return {plain_start: entries[0].result}, work
+
+    # (on one thread they stay with their seeds' other runs: a time limit then cuts the same runs)
+    early = ctx.options.threads > 1
+    first, *plains = run_all(ctx, [lambda: stage1_portfolio(ctx, seeds[0], T0, work=busy, known=known)]
+                             + [lambda k=k, sp=sp: plain_run(k, sp)
+                                for k, sp in enumerate(seeds[1:] if early else [], start=2)])
+    for out in plains:
+        for key, v in (out or ({}, {}))[1].items():
+            busy[key] = busy.get(key, 0.0) + v
+    plains = [out and out[0] for out in plains] if early else [{}] * (len(seeds) - 1)
+    ref0, entries0 = first
     won = entries0[0].start
-    others = [(0.0, "uniform")] + ([won] if won != (0.0, "uniform") else [])
+    others = [plain_start] + ([won] if won != plain_start else [])
 
     def first_seed() -> tuple[list, dict]:
         work = {}
         return stage2_plans(ctx, seeds[0], T0, ref0, entries0, work), work
 
-    def other_seed(k: int, sp: SeedPath) -> tuple[list, dict] | None:
-        if expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
+    def other_seed(k: int, sp: SeedPath, known: dict | None) -> tuple[list, dict] | None:
+        # known: its plain run ({} when not made yet; None: the time limit stopped it)
+        if known is None or expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
             return None
         work = {}
-        return solve_plans(ctx, sp, horizon(sp), starts=others, work=work)[0], work
+        return solve_plans(ctx, sp, horizon(sp), starts=others, work=work, known=known)[0], work
 
     candidates = []
-    for out in run_all(ctx, [first_seed] + [lambda k=k, sp=sp: other_seed(k, sp)
-                                            for k, sp in enumerate(seeds[1:], start=2)]):
+    for out in run_all(ctx, [first_seed] + [lambda k=k, sp=sp, kn=kn: other_seed(k, sp, kn)
+                                            for k, sp, kn in zip(range(2, len(seeds) + 1), seeds[1:], plains)]):
         if out is None:
             break
         candidates += out[0]

@@ -88,9 +88,10 @@ class _Pool:
         self.closed = False
 
     def take(self, batch: _Batch | None = None):
-        """A queued job, preferring one of ``batch`` (newest first); None when none (cond held)."""
+        """A queued job, preferring one of ``batch`` (in the batch's order, which callers choose:
+        long runs first, say); None when none (cond held)."""
         if batch is not None:
-            for item in reversed(self.queue):
+            for item in self.queue:
                 if item[0] is batch:
                     self.queue.remove(item)
                     return item
