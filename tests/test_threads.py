@@ -45,6 +45,20 @@ def test_nested_jobs_join_the_pool():
     assert (a[0], b[0]) == (0, 1) and a[1] != b[1]
 
 
+def test_a_worker_waiting_on_a_nested_batch_runs_it_in_order():
+    """The pipeline orders its batches (long runs first); a worker waiting on its own nested
+    batch must keep that order (here the pool's other worker is held, so it runs them all)."""
+    started, release = [], threading.Event()
+
+    def outer():
+        out = run_all([lambda i=i: started.append(i) for i in range(5)], 2)
+        release.set()
+        return out
+
+    run_all([outer, lambda: release.wait(10)], 2)
+    assert started == [0, 1, 2, 3, 4]
+
+
 def test_a_job_error_is_raised():
     def bad():
         raise ValueError("boom")
