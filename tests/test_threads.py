@@ -173,6 +173,21 @@ def test_pipeline_threads_give_the_same_result(tmp_path):
     assert [c.cost for c in one.candidates] == [c.cost for c in two.candidates]
 
 
+def test_a_searched_horizon_on_threads_gives_the_sequential_plans(tmp_path):
+    """With no horizon given, the horizon search runs its longest horizons first on threads,
+    and the other seeds' plain stage-1 runs go beside the portfolio: the same horizons, scores
+    and plans as one thread."""
+    from chddp_opt.pipeline import SolveOptions, solve
+    from chddp_opt.problem import random_problem
+
+    problem = random_problem(1, "hybrid_integrator")
+    one, two = (solve(problem, SolveOptions(workers=w, cache_dir=str(tmp_path))) for w in (1, 2))
+    assert len(one.seed_paths) > 1 and one.stages["horizon"].details["scores"]
+    assert two.stages["horizon"].details == one.stages["horizon"].details
+    assert [c.cost for c in two.candidates] == [c.cost for c in one.candidates]
+    np.testing.assert_array_equal(two.us, one.us)
+
+
 def test_speculative_merge_search_gives_the_sequential_plans(tmp_path):
     """integrator_maze's mode-sequence search merges runs shorter than 3 and 10 knots (both
     valid) and then 25 (not): with 2 or 3 threads the later lengths run speculatively from the
