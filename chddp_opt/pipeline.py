@@ -115,8 +115,9 @@ class SolveOptions:
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
         workers: threads for the independent stage runs (the horizon search, the stage-1
-            portfolio, the stage-2 runs of its mode sequences, the other seeds beside the
-            shortest seed's stage 2, the merge search's next lengths speculatively;
+            portfolio, the stage-2 runs of its mode sequences, the other seeds (their plain
+            stage-1 runs beside the portfolio, the rest beside the shortest seed's stage 2),
+            the merge search's next lengths speculatively;
             :mod:`chddp_opt.threads`); None: ``$CHDDP_THREADS``, else
             min(2, CPU count) (batch runs set 1 in their worker processes); 1: one after the
             other. The result does not depend on it (each run is pure in its arguments and
