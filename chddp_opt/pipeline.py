@@ -264,10 +264,17 @@ class Candidate:
                     stages={k: r.to_json() for k, r in self.stages().items()})
 
 
-def run_all(ctx: Context, jobs: list) -> list:
+def run_all(ctx: Context, jobs: list, order: list[int] | None = None) -> list:
     """Results of the zero-argument callables ``jobs``, in order, on ``options.threads`` threads
-    (:func:`chddp_opt.threads.run_all`)."""
-    return threads.run_all(jobs, ctx.options.threads)
+    (:func:`chddp_opt.threads.run_all`). order: the order to start them in on threads (long
+    runs first, so that none is left finishing alone); on one thread they run in the list's
+    order, which is what a time limit cuts."""
+    if order is None or ctx.options.threads <= 1:
+        return threads.run_all(jobs, ctx.options.threads)
+    out: list = [None] * len(jobs)
+    for i, r in zip(order, threads.run_all([jobs[i] for i in order], ctx.options.threads)):
+        out[i] = r
+    return out
 
 
 def choose_horizon(system: HybridSystem, path_length: float, x0: np.ndarray, options: HorizonOptions = HorizonOptions(),
@@ -307,15 +314,9 @@ def search_horizon(ctx: Context, seed_path: SeedPath) -> tuple[int, dict, Stage1
         ref = reference_states(system, seed_path.points, x0, goal, T)
         return solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=0.0))
 
-    # on threads the longest horizons start first (they take longest, and started last they leave
-    # one thread finishing alone); on one thread the list's order (what a time limit cuts); the
-    # results are taken in the list's order either way
-    order = sorted(range(len(Ts)), key=lambda i: -Ts[i]) if ctx.options.threads > 1 else list(range(len(Ts)))
-    done: list = [None] * len(Ts)
-    for i, s1 in zip(order, run_all(ctx, [lambda i=i: run(i, Ts[i]) for i in order])):
-        done[i] = s1
+    longest_first = sorted(range(len(Ts)), key=lambda i: -Ts[i])
     scores, runs = {}, {}
-    for T, s1 in zip(Ts, done):
+    for T, s1 in zip(Ts, run_all(ctx, [lambda i=i, T=T: run(i, T) for i, T in enumerate(Ts)], longest_first)):
         if s1 is None:
             break
         runs[T] = s1
@@ -385,14 +386,9 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
                             p_init=p0, deadline=ctx.deadline)
 
     # on threads, the first (plain) run first, then the others from the last: the long runs (the
-    # larger switching weight, single-mode starts) come last in the list, and started early they
-    # do not leave one thread finishing alone; on one thread the list's order (what a time limit
-    # cuts); the results are taken in the list's order either way
-    n = len(starts)
-    order = [0] + list(range(n - 1, 0, -1)) if ctx.options.threads > 1 else list(range(n))
-    results: list = [None] * n
-    for i, s1 in zip(order, run_all(ctx, [lambda i=i: run(i, *starts[i]) for i in order])):
-        results[i] = s1
+    # larger switching weight, single-mode starts) come last in the list
+    order = [0] + list(range(len(starts) - 1, 0, -1))
+    results = run_all(ctx, [lambda i=i: run(i, *starts[i]) for i in range(len(starts))], order)
     entries: list[Stage1Entry] = []
     for (w, start), s1 in zip(starts, results):
         if s1 is None:
