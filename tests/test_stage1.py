@@ -63,3 +63,67 @@ def test_hybrid_integrator_picks_the_direction_of_the_goal():
     assert h.one_hot
     moving = h.us[:, 0] > 1e-6
     assert np.all(h.modes[moving] == 1)  # the 45-degree mode
+
+
+def test_a_crawling_run_ends_its_schedule_after_stall_rounds():
+    """Inner solves cut at one iteration all end at their limit: the schedule stops after
+    stall_rounds of them (and says why), where without the rule it runs every round."""
+    from dataclasses import replace
+
+    from chddp_opt.ddp import DDPOptions
+    from chddp_opt.stage1 import Stage1Options
+
+    s = make_system("box_pushing")
+    x0, goal, tol = np.zeros(3), np.array([-2.0, 0.0, np.pi / 2]), np.array([0.1, 0.1, 0.2])
+    ref = _straight(s, x0, goal, 150)
+    cut = Stage1Options(ddp=DDPOptions(max_iter=1), max_outer=6)
+    h = solve_stage1(s, x0, goal, tol, ref, replace(cut, stall_rounds=3))
+    assert h.outer_iterations == 3 and h.iterations == 3
+    assert h.record.details["stalled"] and "the last 3 ended at the iteration limit" in h.record.reason
+    assert h.record.details["inner"] == {"max_iterations": 3}
+    full = solve_stage1(s, x0, goal, tol, ref, replace(cut, stall_rounds=0))
+    assert full.outer_iterations == 6 and not full.record.details["stalled"]
+    # the first three rounds are the same solves either way
+    again = solve_stage1(s, x0, goal, tol, ref, replace(cut, stall_rounds=0, max_outer=3))
+    np.testing.assert_array_equal(again.us, h.us)
+    np.testing.assert_array_equal(again.p, h.p)
+
+
+def test_a_run_advanced_round_by_round_is_the_run_solved_at_once():
+    from chddp_opt.stage1 import Stage1Options, Stage1Run
+
+    s = make_system("box_pushing")
+    x0, goal, tol = np.zeros(3), np.array([-2.0, 0.0, np.pi / 2]), np.array([0.1, 0.1, 0.2])
+    ref = _straight(s, x0, goal, 150)
+    opts = Stage1Options(switch_weight=9.0)  # six sparsity rounds
+    whole = solve_stage1(s, x0, goal, tol, ref, opts)
+    run = Stage1Run(s, x0, goal, tol, ref, opts)
+    with pytest.raises(ValueError, match="no sparsity round"):
+        run.result()
+    steps = 0
+    while not run.done:
+        run.advance(1)
+        steps += 1
+    part = run.result()
+    assert steps == whole.outer_iterations == part.outer_iterations and steps >= 2
+    assert part.iterations == whole.iterations and part.c_st == whole.c_st
+    np.testing.assert_array_equal(part.us, whole.us)
+    np.testing.assert_array_equal(part.modes, whole.modes)
+
+
+def test_run_distance_scales_controls_by_their_box():
+    from chddp_opt.stage1 import Stage1Run
+
+    s = make_system("box_pushing")
+    x0, goal, tol = np.zeros(3), np.array([1.0, 0.0, 0.0]), np.array([0.1, 0.1, 0.2])
+    ref = _straight(s, x0, goal, 20)
+    a, b = Stage1Run(s, x0, goal, tol, ref), Stage1Run(s, x0, goal, tol, ref)
+    assert a.distance(b) == 0.0
+    lo, hi = np.max(s.lower, axis=0), np.min(s.upper, axis=0)
+    b.ws = a.ws.copy()
+    b.ws[7, 0] += 0.25 * (hi[0] - lo[0])  # a quarter of the first control's box
+    assert a.distance(b) == pytest.approx(0.25) and b.distance(a) == pytest.approx(0.25)
+    b.ws[3, s.m + 1] += 0.5  # half a mode
+    assert a.distance(b) == pytest.approx(0.5)
+    short = Stage1Run(s, x0, goal, tol, ref[:-1])
+    assert a.distance(short) == np.inf
