@@ -34,7 +34,7 @@ from .problem import Problem
 from .regions import RegionSet, compute_regions
 from .result import Result, SolveStatus, StageRecord, StageStatus, scored_result
 from .seeds import SeedPath, homotopy_paths, rrt_path, seed_from_points
-from .stage1 import Stage1Options, Stage1Result, reference_states, solve_stage1, track
+from .stage1 import Stage1Options, Stage1Result, Stage1Run, reference_states, solve_stage1, track
 from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
 from .systems import HybridSystem
 
@@ -142,6 +142,7 @@ class SolveOptions:
     modes_min_lengths: tuple[int, ...] = (3, 10, 25)
     switch_weights: tuple[float, ...] = (1.0, 9.0)
     single_mode_starts: bool = True
+    merge_tol: float = 1e-2
     stage2_runs: int = 3
     weights: ObjectiveWeights = ObjectiveWeights()
     stage1: Stage1Options = Stage1Options()
@@ -160,6 +161,8 @@ class SolveOptions:
             raise ValueError("coverage_target in (0, 1] and max_regions >= 1 needed")
         if self.multi_start_factor < 1:
             raise ValueError("multi_start_factor: must be >= 1")
+        if not self.merge_tol >= 0:
+            raise ValueError(f"merge_tol: must be >= 0, got {self.merge_tol}")
         if self.time_limit is not None and not (self.time_limit > 0 and math.isfinite(self.time_limit)):
             raise ValueError(f"time_limit: must be a positive number of seconds, got {self.time_limit}")
         if self.workers is not None and not (isinstance(self.workers, int) and self.workers >= 1):
@@ -376,27 +379,41 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
         p_init = np.broadcast_to(np.asarray(p_init, float), (T, system.n_modes)).copy()
     starts = list(starts or portfolio_starts(ctx, p_init))
 
-    def run(i: int, w: float, start) -> Stage1Result | None:
+    def first(i: int, w: float, start) -> Stage1Run | Stage1Result | None:
         s1 = (known or {}).get((w, start))
         if s1 is not None or (i > 0 and ctx.expired()):
             return s1
         p0 = p_init if start == "given" else None if start == "uniform" else \
             np.tile(np.eye(system.n_modes)[start], (T, 1))
-        return solve_stage1(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init=us_init,
-                            p_init=p0, deadline=ctx.deadline)
+        return Stage1Run(system, x0, goal, tol, ref, replace(opts.stage1, switch_weight=w), us_init, p0
+                         ).advance(1, ctx.deadline)
 
     # on threads, the first (plain) run first, then the others from the last: the long runs (the
     # larger switching weight, single-mode starts) come last in the list
     order = [0] + list(range(len(starts) - 1, 0, -1))
-    results = run_all(ctx, [lambda i=i: run(i, *starts[i]) for i in range(len(starts))], order)
+    runs = run_all(ctx, [lambda i=i: first(i, *starts[i]) for i in range(len(starts))], order)
+    # a run whose first sparsity round ended where an earlier run of the same weight's did is
+    # headed for the same minimum (the single-mode starts of a many-mode system mostly are):
+    # it goes no further (taken in list order, so the same runs stop on any number of threads)
+    merged = set()
+    for i, r in enumerate(runs):
+        if isinstance(r, Stage1Run) and not r.done and opts.merge_tol > 0:
+            if any(isinstance(q, Stage1Run) and j not in merged and starts[j][0] == starts[i][0]
+                   and r.distance(q) <= opts.merge_tol for j, q in enumerate(runs[:i])):
+                merged.add(i)
+    rest = [i for i in order if isinstance(runs[i], Stage1Run) and i not in merged]
+    for i, s1 in zip(rest, run_all(ctx, [lambda i=i: runs[i].advance(deadline=ctx.deadline).result()
+                                         for i in rest])):
+        runs[i] = s1
+    results = [r.result() if isinstance(r, Stage1Run) else r for r in runs]
     entries: list[Stage1Entry] = []
-    for (w, start), s1 in zip(starts, results):
+    for i, ((w, start), s1) in enumerate(zip(starts, results)):
         if s1 is None:
             continue  # the time limit: not started
         if work is not None and s1 is not (known or {}).get((w, start)):
             work["stage1"] = work.get("stage1", 0.0) + s1.seconds
-        if any(np.array_equal(s1.modes, e.result.modes) for e in entries):
-            continue  # the same mode sequence: stage 2 would repeat itself
+        if i in merged or any(np.array_equal(s1.modes, e.result.modes) for e in entries):
+            continue  # merged, or the same mode sequence: stage 2 would repeat itself
         j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
         entries.append(Stage1Entry(j, mode_switches(s1.modes), s1, (w, start)))
     entries.sort(key=lambda e: (e.objective, e.switches))

@@ -378,3 +378,34 @@ def test_iteration_limit_is_reported_not_hidden(iris_cache, tmp_path):
     assert rec["stages"]["stage1"]["one_hot"] in (True, False)
     assert rec["stages"]["stage1"]["status"] in ("max_iterations", "not_one_hot")
     assert rec["iterations"]["stage2"] == st2.iterations
+
+
+def test_the_portfolio_merges_only_runs_headed_for_the_same_sequence(monkeypatch):
+    """integrator_maze: the single-mode starts of its 8 modes end their first sparsity round
+    within 1e-3 of the uniform start's, so they go no further; the portfolio's distinct mode
+    sequences, their objectives and the starts they are credited to are those of every run
+    solved to its end."""
+    from chddp_opt import pipeline
+    from chddp_opt.seeds import homotopy_paths
+
+    problem = load_problem(PROBLEMS / "integrator_maze.yaml")
+    system, env = problem.make_system(), problem.environment()
+    seed = homotopy_paths(env, problem.start[:2], problem.goal[:2], system.circumradius + 0.15, k=1)[0]
+    continued = []
+    real = pipeline.Stage1Run.advance
+
+    def spy(self, rounds=None, deadline=None):
+        if rounds is None:
+            continued.append(self)
+        return real(self, rounds, deadline)
+
+    monkeypatch.setattr(pipeline.Stage1Run, "advance", spy)
+    out = {}
+    for tol in (0.0, 1e-2):
+        continued.clear()
+        ctx = pipeline.Context(problem, system, env, None, SolveOptions(merge_tol=tol, workers=1))
+        _, entries = pipeline.stage1_portfolio(ctx, seed, problem.horizon)
+        out[tol] = (len(continued), [(e.objective, e.switches, e.result.modes.tolist(), e.start) for e in entries])
+    assert len(pipeline.portfolio_starts(ctx)) == 19
+    assert out[0.0][0] == 19 and out[1e-2][0] <= 4, (out[0.0][0], out[1e-2][0])  # 3 here
+    assert out[1e-2][1] == out[0.0][1]
