@@ -47,6 +47,30 @@ from .compiled import compile_functions, library_of
 from .threads import SYMBOLIC_LOCK, on_caller
 
 
+def _load_numba_target() -> None:
+    """Load numba's CPU target now (its first cached kernel would) without the BLAS probe in it:
+    the probe imports scipy.linalg, 0.2 s of a warm ``chddp solve``, only to learn whether
+    ``np.dot`` could call BLAS, and no kernel here calls BLAS (their loops are explicit). Numba
+    code that calls ``np.dot`` later imports it then as usual; only numba's ``np.correlate`` and
+    ``np.convolve`` keep their plain loops in this process."""
+    import sys
+
+    probe = "scipy.linalg.cython_blas"
+    if "numba.np.arraymath" in sys.modules or probe in sys.modules:
+        return  # loaded already, or BLAS is there anyway
+    sys.modules[probe] = None  # importing it raises ImportError: numba records "no BLAS"
+    try:
+        from numba.core.registry import cpu_target
+
+        cpu_target.target_context.refresh()
+    finally:
+        if sys.modules.get(probe, 0) is None:
+            del sys.modules[probe]
+
+
+_load_numba_target()
+
+
 def model_cache(fn: Callable) -> Callable:
     """Memoise a model builder (its arguments hash by value). A model is built once, under one
     lock, on the thread that runs the solve's threads (:func:`chddp_opt.threads.on_caller`):

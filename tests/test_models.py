@@ -295,3 +295,30 @@ def test_native_cost_terms_match_the_virtual_machine():
     for k in want:
         assert got[k] == pytest.approx(want[k], rel=1e-12, abs=1e-14)
     assert sum(got.values()) == pytest.approx(cost, rel=1e-12)
+
+
+def test_kernels_load_without_importing_scipy_linalg_and_numba_blas_still_works():
+    """models loads numba's target without its BLAS probe (scipy.linalg, 0.2 s per process):
+    a solve's kernels run without scipy.linalg, and numba code using np.dot afterwards gets
+    BLAS as usual (its product equals numpy's)."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys\n"
+        "import numpy as np\n"
+        "from chddp_opt import ddp\n"
+        "from chddp_opt.objective import fixed_mode_ocp\n"
+        "from chddp_opt.systems import make_system\n"
+        "s = make_system('unicycle')\n"
+        "ocp = fixed_mode_ocp(s, np.zeros(3), np.array([1.0, 0.5, 0.0]), np.full(3, 0.1), np.zeros(30, int))\n"
+        "r = ddp.solve_ddp(ocp, np.zeros((30, s.m)))\n"
+        "assert r.status.ok, r.status\n"
+        "assert 'scipy.linalg' not in sys.modules, 'scipy.linalg imported'\n"
+        "import numba\n"
+        "f = numba.njit(lambda a, b: np.dot(a, b))\n"
+        "a = np.arange(12.0).reshape(3, 4)\n"
+        "assert np.array_equal(f(a, a.T), a @ a.T)\n"
+        "print('ok')\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
