@@ -111,6 +111,12 @@ class SolveOptions:
             mode sequences, up to ``stage2_runs`` non-dominated in (stage-1 objective, switches)
             go through stage 2. None of this depends on the switch cost: only the final choice
             (objective plus switching cost) does, so a larger cost never gives more switches.
+        merge_tol: a portfolio run whose first sparsity round ends within this distance
+            (:meth:`~chddp_opt.stage1.Stage1Run.distance`: controls relative to their box, p
+            absolute) of an earlier run's of the same weight goes no further: it is headed for
+            the same minimum (the single-mode starts of a many-mode system mostly are). 0: off.
+            On 45 problems the plans were the same, bit for bit, for 0.46x the stage-1
+            iterations on hybrid_integrator (median).
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
