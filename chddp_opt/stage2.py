@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass, field, replace
 
 import casadi as ca
+import numba as nb
 import numpy as np
 
 from .ddp import DDPOptions, DDPResult, solve_ddp
@@ -116,6 +117,31 @@ class Stage2Options:
     def clearance_for(self, system: HybridSystem) -> float:
         """The clearance (m) stage 2 keeps for this system (see ``clearance``)."""
         return self.clearance_fraction * system.circumradius if self.clearance is None else float(self.clearance)
+
+
+@nb.njit(cache=True, nogil=True)
+def _segment_slack(A, b, verts, out):
+    """out[t] = min over the footprint vertices v of knots t and t+1 and the faces of segment
+    t's region of b - A v (A (T, F, 2), b (T, F), verts (T+1, k, 2), C-contiguous); NaN where any
+    term is NaN. The same products and sums as numpy's ``b - (A0 v0 + A1 v1)``, so the same bits,
+    without numpy's (T, k, F) temporaries: 4x faster (0.32 against 1.3 ms at T = 1600, 16 faces)."""
+    T, F = b.shape
+    k = verts.shape[1]
+    for t in range(T):
+        best, nan = np.inf, False
+        for knot in range(t, t + 2):
+            for j in range(k):
+                x, y = verts[knot, j, 0], verts[knot, j, 1]
+                for f in range(F):
+                    s = b[t, f] - (A[t, f, 0] * x + A[t, f, 1] * y)
+                    best = min(best, s)
+                    nan |= s != s
+        out[t] = np.nan if nan else best
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) stage 2's kernel (``make install`` runs it)."""
+    _segment_slack(np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((2, 1, 2)), np.zeros(1))
 
 
 #: region faces per call of the compiled region terms: a call whose faces are all padding is
@@ -477,12 +503,10 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         """(T,) least slack b - A v over the footprint vertices v of both knots of each segment;
         A (T, F, 2), b (T, F): each segment's region (padded rows have slack 1)."""
         verts = place_footprint(system.footprint, system.config(xn))  # (T+1, k, 2)
-        A0, A1 = A[:, None, :, 0], A[:, None, :, 1]
-
-        def least(v):  # A v written out: einsum's two products and one sum (the same bits), 2x faster
-            return np.min(b[:, None, :] - (A0 * v[:, :, None, 0] + A1 * v[:, :, None, 1]), axis=(1, 2))
-
-        return np.minimum(least(verts[:-1]), least(verts[1:]))
+        out = np.empty(len(b))
+        _segment_slack(np.ascontiguousarray(A, float), np.ascontiguousarray(b, float),
+                       np.ascontiguousarray(verts, float), out)
+        return out
 
     def sagitta(xn: np.ndarray) -> np.ndarray:
         """(T,) largest distance a footprint vertex strays from the straight line between its
@@ -558,7 +582,13 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         tight = slack - np.minimum(1e-7, 0.5 * slack)
         keeps = np.maximum(room, np.minimum(clearance, tight))
         margin = np.clip(np.minimum(want, np.where(slack >= clearance, keeps, room)), 0.0, None)
-        shrunk = replace(full, b=tuple(bt - mt * np.linalg.norm(At, axis=1) for At, bt, mt in zip(A, b, margin)))
+        # b - margin |a| per face, for all segments at once (np.linalg.norm's own arithmetic, so
+        # the same bits as a call per segment: T calls of it were 3 % of stage 2 at T = 1600)
+        faces = [len(bt) for bt in b]
+        rows_A = np.concatenate(A)
+        norms = np.sqrt(np.add.reduce(rows_A * rows_A, axis=1))
+        b_shrunk = np.concatenate(b) - np.repeat(margin, faces) * norms
+        shrunk = replace(full, b=tuple(np.split(b_shrunk, np.cumsum(faces)[:-1])))
         return rows, F, shrunk, free, bool(np.all(margin >= clearance * (1 - 1e-9)))
 
     seg = np.arange(T)

@@ -409,3 +409,31 @@ def test_the_portfolio_merges_only_runs_headed_for_the_same_sequence(monkeypatch
     assert len(pipeline.portfolio_starts(ctx)) == 19
     assert out[0.0][0] == 19 and out[1e-2][0] <= 4, (out[0.0][0], out[1e-2][0])  # 3 here
     assert out[1e-2][1] == out[0.0][1]
+
+
+def test_stage2_segment_slack_kernel_gives_numpys_bits():
+    """The numba kernel of stage 2's region slack against the numpy formula it replaced, on
+    random regions and footprints (NaN and inf included): equal to the bit."""
+    from chddp_opt.stage2 import _segment_slack
+
+    def numpy_slack(A, b, verts):
+        A0, A1 = A[:, None, :, 0], A[:, None, :, 1]
+
+        def least(v):
+            return np.min(b[:, None, :] - (A0 * v[:, :, None, 0] + A1 * v[:, :, None, 1]), axis=(1, 2))
+
+        return np.minimum(least(verts[:-1]), least(verts[1:]))
+
+    rng = np.random.default_rng(0)
+    for trial in range(200):
+        T, F, k = rng.integers(1, 40), rng.integers(1, 20), rng.integers(1, 6)
+        A = rng.normal(size=(T, F, 2)) * 10 ** rng.uniform(-3, 3)
+        b = rng.normal(size=(T, F))
+        verts = rng.normal(size=(T + 1, k, 2)) * 10 ** rng.uniform(-2, 2)
+        if trial % 10 == 0:
+            verts[rng.integers(T + 1), rng.integers(k), 0] = np.nan
+        if trial % 15 == 0:
+            A[rng.integers(T), rng.integers(F), 1] = np.inf
+        out = np.empty(T)
+        _segment_slack(A, b, verts, out)
+        np.testing.assert_array_equal(out, numpy_slack(A, b, verts))
