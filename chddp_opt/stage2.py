@@ -603,7 +603,8 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
             break
         rows, F, regions, free, clear = regions_around(xs)
         ocp = ocp_for(regions, seg, 0.0, mu)
-        state.update(A=rows[:, :2 * F].reshape(T, F, 2), b=rows[:, 2 * F:], free=free)
+        state.update(A=np.ascontiguousarray(rows[:, :2 * F]).reshape(T, F, 2),  # copied once per run
+                     b=np.ascontiguousarray(rows[:, 2 * F:]), free=free)
         res = solve_ddp(ocp, us, options.ddp, accept=accept)
         iterations += res.iterations
         runs.append(res.status.value)
