@@ -116,7 +116,8 @@ class SolveOptions:
             absolute) of an earlier run's of the same weight goes no further: it is headed for
             the same minimum (the single-mode starts of a many-mode system mostly are). 0: off.
             On 45 problems the plans were the same, bit for bit, for 0.46x the stage-1
-            iterations on hybrid_integrator (median).
+            iterations on hybrid_integrator (median); a plan can change where the merged run
+            would have ended at another sequence (on one integrator test, a cheaper plan).
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).

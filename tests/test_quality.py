@@ -25,9 +25,11 @@ def test_merge_short_segments_by_hand():
 
 def _integrator_problem(switch_cost: float) -> dict:
     # the goal lies 22.5 degrees off the nearest direction mode: without a switching cost the
-    # cheapest plan alternates the two neighbouring directions
+    # cheapest plan found switches between the two neighbouring directions more often (at 120
+    # steps: 3 switches for 19.905 against 1 for 19.966). At 80 steps the plans with 1 and 3
+    # switches cost the same since the portfolio's merge rule, so the cost had nothing to choose.
     return dict(system="hybrid_integrator", workspace=[[0, 0], [6, 6]], start=[0.5, 0.5],
-                goal=[0.5 + 4.5 * np.cos(np.pi / 8), 0.5 + 4.5 * np.sin(np.pi / 8)], horizon=80,
+                goal=[0.5 + 4.5 * np.cos(np.pi / 8), 0.5 + 4.5 * np.sin(np.pi / 8)], horizon=120,
                 mode_switch_cost=switch_cost)
 
 
