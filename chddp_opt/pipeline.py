@@ -408,19 +408,20 @@ def stage1_portfolio(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarr
             if any(isinstance(q, Stage1Run) and j not in merged and starts[j][0] == starts[i][0]
                    and r.distance(q) <= opts.merge_tol for j, q in enumerate(runs[:i])):
                 merged.add(i)
-    rest = [i for i in order if isinstance(runs[i], Stage1Run) and i not in merged]
-    for i, s1 in zip(rest, run_all(ctx, [lambda i=i: runs[i].advance(deadline=ctx.deadline).result()
-                                         for i in rest])):
+    # the rest to their end, started in the same order (on one thread: the list's)
+    rest = [i for i, r in enumerate(runs) if isinstance(r, Stage1Run) and i not in merged]
+    rest_order = sorted(range(len(rest)), key=lambda k: order.index(rest[k]))
+    jobs = [lambda i=i: runs[i].advance(deadline=ctx.deadline).result() for i in rest]
+    for i, s1 in zip(rest, run_all(ctx, jobs, rest_order)):
         runs[i] = s1
-    results = [r.result() if isinstance(r, Stage1Run) else r for r in runs]
     entries: list[Stage1Entry] = []
-    for i, ((w, start), s1) in enumerate(zip(starts, results)):
+    for i, ((w, start), s1) in enumerate(zip(starts, runs)):
         if s1 is None:
             continue  # the time limit: not started
         if work is not None and s1 is not (known or {}).get((w, start)):
             work["stage1"] = work.get("stage1", 0.0) + s1.seconds
         if i in merged or any(np.array_equal(s1.modes, e.result.modes) for e in entries):
-            continue  # merged, or the same mode sequence: stage 2 would repeat itself
+            continue  # merged (stopped after its first round), or the same mode sequence
         j, _ = evaluate(system, x0, goal, tol, s1.us, s1.modes, opts.weights)
         entries.append(Stage1Entry(j, mode_switches(s1.modes), s1, (w, start)))
     entries.sort(key=lambda e: (e.objective, e.switches))
