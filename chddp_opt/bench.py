@@ -560,16 +560,18 @@ def stage2_calls(paths=None, options=None) -> list[tuple[str, tuple, dict]]:
     captured as (problem name, (), arguments by name) of :func:`chddp_opt.stage2.solve_stage2`
     (its deadline dropped), so that stage 2 can be re-run alone on the same inputs. The pipeline
     runs on one thread here: the same plans, and no speculative merge trial that a success
-    before it cut short (on threads which of those start depends on timing)."""
+    before it cut short (on threads which of those start depends on timing); and without
+    pruning (``SolveOptions.prune_ratio``), so that every captured run went to its end, as a
+    replay does."""
     from dataclasses import replace
 
-    from . import pipeline
+    from . import pipeline, stage2
     from .problem import load_problem
 
     paths = paths or [p for p in shipped_problems() if os.path.basename(p).startswith("box_")]
     calls: list[tuple[str, tuple, dict]] = []
-    real = pipeline.solve_stage2
-    signature = inspect.signature(real)
+    real = stage2._stage2_steps  # every stage-2 solve (Stage2Run, solve_stage2) starts it
+    signature = inspect.signature(stage2.solve_stage2)
     for path in paths:
         problem = load_problem(path)
 
@@ -580,11 +582,11 @@ def stage2_calls(paths=None, options=None) -> list[tuple[str, tuple, dict]]:
             calls.append((problem.name, (), dict(bound.arguments, deadline=None)))
             return real(*args, **kwargs)
 
-        pipeline.solve_stage2 = spy
+        stage2._stage2_steps = spy
         try:
-            pipeline.solve(problem, replace(options or pipeline.SolveOptions(), workers=1))
+            pipeline.solve(problem, replace(options or pipeline.SolveOptions(), workers=1, prune_ratio=None))
         finally:
-            pipeline.solve_stage2 = real
+            stage2._stage2_steps = real
     return calls
 
 

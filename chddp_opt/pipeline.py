@@ -26,7 +26,7 @@ import numpy as np
 
 from . import threads
 from .environment import Environment
-from .evaluation import Score, mode_switches, score, switch_matrix, switching
+from .evaluation import Score, goal_error, mode_switches, score, switch_matrix, switching
 from .files import number
 from .objective import ObjectiveWeights, evaluate
 from .paths import densify
@@ -35,7 +35,7 @@ from .regions import RegionSet, compute_regions
 from .result import Result, SolveStatus, StageRecord, StageStatus, scored_result
 from .seeds import SeedPath, homotopy_paths, rrt_path, seed_from_points
 from .stage1 import Stage1Options, Stage1Result, Stage1Run, reference_states, solve_stage1, track
-from .stage2 import Feasibility, Stage2Options, Stage2Result, solve_stage2
+from .stage2 import Feasibility, Stage2Options, Stage2Result, Stage2Run, solve_stage2
 from .systems import HybridSystem
 
 __all__ = ["SolveOptions", "HorizonOptions", "Candidate", "Context", "solve", "solve_candidate",
@@ -118,6 +118,16 @@ class SolveOptions:
             On 45 problems the plans were the same, bit for bit, for 0.46x the stage-1
             iterations on hybrid_integrator (median); a plan can change where the merged run
             would have ended at another sequence (on one integrator test, a cheaper plan).
+        prune_ratio, prune_after: the stage-2 runs of a solve are compared after their first
+            ``prune_after`` barrier runs: one whose trajectory then reaches the goal, and whose
+            objective and objective plus switching cost are both over ``prune_ratio`` times the
+            lowest of those (each taken on its own, over the shortest seed's runs and its own
+            seed's), ends there (status ``pruned``; its valid trajectory is kept). It is then
+            neither the plan the mode-sequence search starts from nor the one returned. A run
+            that has not reached the goal is never pruned (its goal term can still fall
+            50-fold). On 47 problems the runs that had reached the goal ended no lower than
+            0.60 times their objective after the first barrier run, so at 2 a pruned run could
+            not have won; the plans were the same. None: off.
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
@@ -151,6 +161,8 @@ class SolveOptions:
     single_mode_starts: bool = True
     merge_tol: float = 1e-2
     stage2_runs: int = 3
+    prune_ratio: float | None = 2.0
+    prune_after: int = 1
     weights: ObjectiveWeights = ObjectiveWeights()
     stage1: Stage1Options = Stage1Options()
     stage2: Stage2Options = Stage2Options()
@@ -170,6 +182,10 @@ class SolveOptions:
             raise ValueError("multi_start_factor: must be >= 1")
         if not self.merge_tol >= 0:
             raise ValueError(f"merge_tol: must be >= 0, got {self.merge_tol}")
+        if self.prune_ratio is not None and not self.prune_ratio >= 1:
+            raise ValueError(f"prune_ratio: must be None or >= 1, got {self.prune_ratio}")
+        if self.prune_after < 1:
+            raise ValueError(f"prune_after: must be >= 1 barrier run, got {self.prune_after}")
         if self.time_limit is not None and not (self.time_limit > 0 and math.isfinite(self.time_limit)):
             raise ValueError(f"time_limit: must be a positive number of seconds, got {self.time_limit}")
         if self.workers is not None and not (isinstance(self.workers, int) and self.workers >= 1):
@@ -455,32 +471,55 @@ def solve_plans(ctx: Context, seed_path: SeedPath, T: int, p_init: np.ndarray | 
     return stage2_plans(ctx, seed_path, T, ref, entries, work), entries[0].start
 
 
-def stage2_plans(ctx: Context, seed_path: SeedPath, T: int, ref: np.ndarray, entries: list[Stage1Entry],
-                 work: dict | None = None) -> list[Candidate]:
-    """Stage 2 on up to ``options.stage2_runs`` of the stage-1 entries' mode sequences
-    (:func:`pareto_pick`), and on as many more (lowest stage-1 objective first) while fewer than
-    that succeeded; every stage-2 plan, in that order. work: as for :func:`solve_plans`."""
+def stage2_picks(ctx: Context, entries: list[Stage1Entry]) -> tuple[list[Stage1Entry], list[Stage1Entry]]:
+    """The entries stage 2 runs on first (:func:`pareto_pick`, up to ``options.stage2_runs``)
+    and the ones tried next when some of those fail (by stage-1 objective, as many)."""
     k = ctx.options.stage2_runs
     picked = pareto_pick(entries, k)
     # the stage-1 objective ignores collisions: when a picked sequence fails in stage 2, the
     # next ones (by objective) are tried, at most k more
-    rest = [e for e in entries if not any(e is q for q in picked)][:k]
+    return picked, [e for e in entries if not any(e is q for q in picked)][:k]
 
-    def run(i: int, e: Stage1Entry) -> Candidate | None:
-        if i > 0 and ctx.expired():
+
+def stage2_starts(ctx: Context, T: int, ref: np.ndarray, picked: list[Stage1Entry]) -> list:
+    """The stage-2 runs of the picked entries, each advanced to the pruning point
+    (:func:`_start`), on the solve's threads; None for one that the time limit kept from starting."""
+    return run_all(ctx, [lambda i=i, e=e: _start(ctx, T, e.result, ref) if i == 0 or not ctx.expired() else None
+                         for i, e in enumerate(picked)])
+
+
+def stage2_plans(ctx: Context, seed_path: SeedPath, T: int, ref: np.ndarray, entries: list[Stage1Entry],
+                 work: dict | None = None, anchor: np.ndarray | None = None, started: list | None = None
+                 ) -> list[Candidate]:
+    """Stage 2 on up to ``options.stage2_runs`` of the stage-1 entries' mode sequences
+    (:func:`stage2_picks`), and on as many more (lowest stage-1 objective first) while fewer than
+    that succeeded; every stage-2 plan, in that order. work: as for :func:`solve_plans`.
+
+    The picked runs go to the pruning point together (or come ``started``, from
+    :func:`stage2_starts`); then each goes on unless it is pruned against the lowest of
+    ``anchor`` and their own checkpoints (:func:`_anchor`; ``SolveOptions.prune_ratio``).
+    """
+    picked, rest = stage2_picks(ctx, entries)
+    if started is None:
+        started = stage2_starts(ctx, T, ref, picked)
+    anchor = _anchor(ctx, started, picked, anchor)
+
+    def end(e: Stage1Entry, run: Stage2Run | None) -> Candidate | None:
+        if run is None:
             return None
-        return replace(_finish(ctx, seed_path, T, e.result, ref), start=e.start)
+        return replace(_end(ctx, seed_path, T, e.result, run, anchor), start=e.start)
 
     # the picked ones together, then batches of the rest, each as large as the successes still
     # missing: the one-by-one rule starts every one of them (a run adds at most one success);
     # plans are taken in order and end where that rule would have ended them
-    done = run_all(ctx, [lambda i=i, e=e: run(i, e) for i, e in enumerate(picked)])
+    done = run_all(ctx, [lambda e=e, r=r: end(e, r) for e, r in zip(picked, started)])
     used = 0
     while None not in done and used < len(rest):
         missing = len(picked) - sum(c.success for c in done)
         if missing <= 0:
             break
-        done += run_all(ctx, [lambda e=e: run(1, e) for e in rest[used:used + missing]])
+        done += run_all(ctx, [lambda e=e: None if ctx.expired() else end(e, _start(ctx, T, e.result, ref))
+                              for e in rest[used:used + missing]])
         used += missing
     if work is not None:
         work["stage2"] = work.get("stage2", 0.0) + sum(c.stage2.record.seconds for c in done if c is not None)
@@ -536,13 +575,49 @@ def solve_candidate_fixed_modes(ctx: Context, seed_path: SeedPath, us: np.ndarra
     return _finish(ctx, seed_path, T, s1, ref)
 
 
-def _finish(ctx: Context, seed_path: SeedPath, T: int, s1: Stage1Result, ref: np.ndarray) -> Candidate:
-    """Stage 2 from a stage-1 result; keep the cheaper valid of the two trajectories."""
+def _start(ctx: Context, T: int, s1: Stage1Result, ref: np.ndarray) -> Stage2Run:
+    """Stage 2 from a stage-1 result, advanced to the pruning point (``options.prune_after``
+    barrier runs; to its end when pruning is off)."""
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
     feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
-    s2 = solve_stage2(system, x0, goal, tol, s1.modes, s1.us, ref, feas, opts.stage2, opts.weights,
-                      deadline=ctx.deadline)
+    run = Stage2Run(system, x0, goal, tol, s1.modes, s1.us, ref, feas, opts.stage2, opts.weights,
+                    deadline=ctx.deadline)
+    return run.advance(opts.prune_after if opts.prune_ratio is not None else None)
+
+
+def _checkpoint(ctx: Context, run: Stage2Run | None, modes: np.ndarray) -> np.ndarray:
+    """A started stage-2 run's (objective, objective plus switching cost) when its trajectory
+    reaches the goal, else (inf, inf): its goal term can still fall far, so it neither prunes
+    nor is pruned."""
+    if run is None or run.objective is None:
+        return np.full(2, np.inf)
+    err = goal_error(ctx.system, run.xs[-1], np.asarray(ctx.problem.goal, float))
+    if not np.all(err <= np.asarray(ctx.problem.goal_tolerance, float) + 1e-9):
+        return np.full(2, np.inf)
+    return np.array([run.objective, run.objective + switching(ctx.switch_cost, modes)])
+
+
+def _anchor(ctx: Context, runs: list, entries: list[Stage1Entry], anchor: np.ndarray | None = None) -> np.ndarray:
+    """The lowest objective and the lowest objective plus switching cost (each on its own) of
+    the started runs' checkpoints and of ``anchor``."""
+    points = [_checkpoint(ctx, r, e.result.modes) for e, r in zip(entries, runs)]
+    return np.min([np.full(2, np.inf) if anchor is None else anchor] + points, axis=0)
+
+
+def _end(ctx: Context, seed_path: SeedPath, T: int, s1: Stage1Result, run: Stage2Run,
+         anchor: np.ndarray | None = None) -> Candidate:
+    """A started stage-2 run taken to its end, or pruned (``SolveOptions.prune_ratio``) when
+    its objective and its objective plus switching cost are both over the ratio times
+    ``anchor``'s (:func:`_anchor`): then it is neither the plan the mode-sequence search starts
+    from (the lowest objective) nor the one returned (the lowest with switching). Keeps the
+    cheaper valid of the stage-2 and stage-1 trajectories."""
+    ratio, point = ctx.options.prune_ratio, _checkpoint(ctx, run, s1.modes)
+    if (ratio is not None and anchor is not None and not run.finished and np.all(np.isfinite(point))
+            and np.all(point > ratio * anchor)):
+        run.stop(f"pruned after {run.runs} barrier run{'s' if run.runs > 1 else ''}: objective {point[0]:.6g} "
+                 f"(with switching {point[1]:.6g}), over {ratio:g} x the lowest ({anchor[0]:.6g}, {anchor[1]:.6g})")
+    s2 = run.result()
     # the stage-1 trajectory is kept only when it is a valid solution and cheaper (restoration
     # into the regions can cost more than it saves)
     best = Candidate(seed_path, T, s1, s2, s1.us, s1.modes, ctx.score(s1.us, s1.modes), "stage 1", s2.note)
@@ -551,6 +626,11 @@ def _finish(ctx: Context, seed_path: SeedPath, T: int, s1: Stage1Result, ref: np
         if not (best.success and (not c2.success or best.cost < c2.cost)):
             best = c2
     return best
+
+
+def _finish(ctx: Context, seed_path: SeedPath, T: int, s1: Stage1Result, ref: np.ndarray) -> Candidate:
+    """Stage 2 from a stage-1 result, to its end; keep the cheaper valid of the two trajectories."""
+    return _end(ctx, seed_path, T, s1, _start(ctx, T, s1, ref))
 
 
 def merge_short_segments(modes: np.ndarray, min_length: int) -> np.ndarray:
@@ -793,7 +873,8 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     # the whole portfolio on the shortest seed; on the others plain HDDP and the start that gave
     # the shortest seed its lowest stage-1 objective. The other seeds' plain runs go beside the
     # portfolio (they need nothing from it); the shortest seed's stage-2 runs and the rest of the
-    # other seeds run side by side (their stage 1 needs only the winning start).
+    # other seeds' stage 1 run side by side (it needs only the winning start), then every seed's
+    # stage 2 (pruned against the shortest seed's; see below).
     # the horizon search's plain stage-1 run at the chosen T is the portfolio's first run
     t, busy = time.perf_counter(), {}
     T0 = horizon(seeds[0])
@@ -820,20 +901,36 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     won = entries0[0].start
     others = [plain_start] + ([won] if won != plain_start else [])
 
-    def first_seed() -> tuple[list, dict]:
-        work = {}
-        return stage2_plans(ctx, seeds[0], T0, ref0, entries0, work), work
-
-    def other_seed(k: int, sp: SeedPath, known: dict | None) -> tuple[list, dict] | None:
+    def other_stage1(k: int, sp: SeedPath, known: dict | None) -> tuple | None:
         # known: its plain run ({} when not made yet; None: the time limit stopped it)
         if known is None or expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
             return None
         work = {}
-        return solve_plans(ctx, sp, horizon(sp), starts=others, work=work, known=known)[0], work
+        return stage1_portfolio(ctx, sp, horizon(sp), starts=others, work=work, known=known), work
+
+    # the shortest seed's stage-2 runs go to the pruning point beside the other seeds' stage 1;
+    # the lowest of them (a number fixed by then, so any number of threads prunes the same
+    # runs) then prunes every seed's stage-2 runs, which go on side by side
+    picked0, _ = stage2_picks(ctx, entries0)
+    out = run_all(ctx, [lambda: stage2_starts(ctx, T0, ref0, picked0)]
+                  + [lambda k=k, sp=sp, kn=kn: other_stage1(k, sp, kn)
+                     for k, sp, kn in zip(range(2, len(seeds) + 1), seeds[1:], plains)])
+    started0, stage1s = out[0], out[1:]
+    anchor = _anchor(ctx, started0, picked0)
+
+    def first_seed() -> tuple[list, dict]:
+        work = {}
+        return stage2_plans(ctx, seeds[0], T0, ref0, entries0, work, started=started0), work
+
+    def other_seed(sp: SeedPath, s1: tuple | None) -> tuple[list, dict] | None:
+        if s1 is None:
+            return None
+        (ref, entries), work = s1
+        return stage2_plans(ctx, sp, horizon(sp), ref, entries, work, anchor), work
 
     candidates = []
-    for out in run_all(ctx, [first_seed] + [lambda k=k, sp=sp, kn=kn: other_seed(k, sp, kn)
-                                            for k, sp, kn in zip(range(2, len(seeds) + 1), seeds[1:], plains)]):
+    for out in run_all(ctx, [first_seed] + [lambda sp=sp, s1=s1: other_seed(sp, s1)
+                                            for sp, s1 in zip(seeds[1:], stage1s)]):
         if out is None:
             break
         candidates += out[0]

@@ -45,6 +45,7 @@ class StageStatus(enum.Enum):
     REGULARISATION_LIMIT = "regularisation_limit"
     NOT_ONE_HOT = "not_one_hot"  # stage 1: relaxed modes still mixed when the schedule ended
     RESTORATION_FAILED = "restoration_failed"  # stage 2: start could not be made collision free
+    PRUNED = "pruned"  # stage 2: ended early, far costlier than another plan at the same point
     SKIPPED = "skipped"  # the stage did not run
     SOLVED = "solved"  # a planner (KDRRT) or MIQP solver finished with a solution
     TIME_LIMIT = "time_limit"

@@ -41,7 +41,7 @@ from .regions import (RegionSet, RegionTest, obstacle_pieces, patch_regions, seg
 from .result import StageRecord, StageStatus
 from .systems import HybridSystem
 
-__all__ = ["Stage2Options", "Stage2Result", "Feasibility", "solve_stage2", "stage2_model", "stage2_ocp"]
+__all__ = ["Stage2Options", "Stage2Result", "Stage2Run", "Feasibility", "solve_stage2", "stage2_model", "stage2_ocp"]
 
 
 @dataclass(frozen=True)
@@ -454,6 +454,63 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     ``time.perf_counter()`` value after which no further barrier run starts (status
     ``time_limit``; the best accepted iterate so far is returned).
     """
+    return Stage2Run(system, x0, goal, tol, modes, us_init, ref, feasibility, options, weights, guide,
+                     deadline).result()
+
+
+class Stage2Run:
+    """One stage-2 solve advanced a barrier run at a time (:meth:`advance`), so that the
+    pipeline can compare candidates after their first runs and end the ones far costlier than
+    another (:meth:`stop`); :func:`solve_stage2` runs one to its end, with the same bits.
+    Arguments as :func:`solve_stage2`; nothing runs before the first :meth:`advance`.
+
+    runs: barrier runs done; objective: the last run's objective (control + goal; None before
+    the first); xs: its trajectory; seconds: the time spent in the run (pauses not counted).
+    """
+
+    def __init__(self, *args, **kwargs):
+        self._steps = _stage2_steps(*args, **kwargs)
+        self._result: Stage2Result | None = None
+        self.runs, self.objective, self.xs, self.seconds = 0, None, None, 0.0
+
+    def _send(self, message: str | None) -> None:
+        t = time.perf_counter()
+        try:
+            self.runs, self.objective, self.xs = self._steps.send(message)
+        except StopIteration as end:
+            self._result = end.value
+        self.seconds += time.perf_counter() - t
+
+    @property
+    def finished(self) -> bool:
+        return self._result is not None
+
+    def advance(self, runs: int | None = None) -> "Stage2Run":
+        """Up to ``runs`` more barrier runs (None: to the end; the first call also restores a
+        colliding start)."""
+        while not self.finished and (runs is None or runs > 0):
+            self._send(None)
+            runs = None if runs is None else runs - 1
+        return self
+
+    def stop(self, reason: str) -> None:
+        """End after the runs done so far (status ``pruned``, ``reason``), keeping their best."""
+        if not self.finished:
+            self._send(reason)
+
+    def result(self) -> Stage2Result:
+        self.advance()
+        r = self._result
+        return replace(r, record=replace(r.record, seconds=self.seconds))
+
+
+def _stage2_steps(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np.ndarray,
+                  modes: np.ndarray, us_init: np.ndarray, ref: np.ndarray, feasibility: Feasibility,
+                  options: Stage2Options = Stage2Options(),
+                  weights: ObjectiveWeights = ObjectiveWeights(), guide: RegionSet | None = None,
+                  deadline: float | None = None):
+    """:class:`Stage2Run`'s generator: yields (runs, objective, xs) after each barrier run
+    (sent a reason, it ends there as pruned) and returns the :class:`Stage2Result`."""
     t0 = time.perf_counter()
     modes = np.asarray(modes, int)
     T = len(modes)
@@ -596,7 +653,7 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
     start_us = us
     best, best_j, runs, iterations, best_clear = None, np.inf, [], 0, False
     j_prev = np.inf
-    timed_out, done = False, False
+    timed_out, done, pruned = False, False, None
     for k in range(options.max_outer):
         if k > 0 and deadline is not None and time.perf_counter() > deadline:
             timed_out = True
@@ -617,10 +674,15 @@ def solve_stage2(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: np
         j_prev = j
         if done:
             break
+        pruned = yield len(runs), j, xs
+        if pruned:
+            break
         mu = max(mu * options.barrier_factor, options.barrier_min)
     status = StageStatus.TIME_LIMIT if timed_out else StageStatus.from_ddp(best.status)
     reason = f"time limit reached after {len(runs)} barrier runs" if timed_out else best.reason
-    if not timed_out and not done and status is StageStatus.CONVERGED:  # the runs ran out, not the progress
+    if pruned:
+        status, reason = StageStatus.PRUNED, pruned
+    elif not timed_out and not done and status is StageStatus.CONVERGED:  # the runs ran out, not the progress
         status = StageStatus.MAX_ITERATIONS
         reason = (f"{options.max_outer} barrier runs (max_outer) ended with the objective still falling "
                   f"(mu {mu:.0e})")

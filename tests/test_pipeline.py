@@ -136,18 +136,23 @@ def stage2_records(iris_cache):
     """Solve with the stage-2 entry point and the DDP's accept hook spied on: every stage-2 run
     (inputs and Stage2Result) and every accepted line-search trial (xs, ws, modes) are recorded:
     {name: (problem, result, runs, accepted)}."""
-    import chddp_opt.pipeline as pipeline_mod
-
     out = {}
-    real_stage2, real_ddp = pipeline_mod.solve_stage2, stage2_mod.solve_ddp
+    real_steps, real_ddp = stage2_mod._stage2_steps, stage2_mod.solve_ddp
     for path in STAGE2_PROBLEMS:
         runs, accepted, current = [], [], threading.local()  # stage-2 runs go on several threads
 
         def stage2_spy(system, x0, goal, tol, modes, *args, **kwargs):
-            current.modes = np.array(modes)
-            res = real_stage2(system, x0, goal, tol, modes, *args, **kwargs)
-            runs.append(dict(modes=np.array(modes), result=res))
-            return res
+            # every stage-2 solve is this generator, resumed a barrier run at a time (a paused
+            # run can go on in another thread: the modes are set at every resumption)
+            steps, message = real_steps(system, x0, goal, tol, modes, *args, **kwargs), None
+            while True:
+                current.modes = np.array(modes)
+                try:
+                    out = steps.send(message)
+                except StopIteration as end:
+                    runs.append(dict(modes=np.array(modes), result=end.value))
+                    return end.value
+                message = yield out
 
         def ddp_spy(ocp, ws_init, options=None, accept=None):
             if accept is None:  # restoration runs are not stage-2 iterates
@@ -162,7 +167,7 @@ def stage2_records(iris_cache):
             return real_ddp(ocp, ws_init, options, accept=accept_spy)
 
         mp = pytest.MonkeyPatch()
-        mp.setattr(pipeline_mod, "solve_stage2", stage2_spy)
+        mp.setattr(stage2_mod, "_stage2_steps", stage2_spy)
         mp.setattr(stage2_mod, "solve_ddp", ddp_spy)
         try:
             problem = load_problem(path)
@@ -409,6 +414,66 @@ def test_the_portfolio_merges_only_runs_headed_for_the_same_sequence(monkeypatch
     assert len(pipeline.portfolio_starts(ctx)) == 19
     assert out[0.0][0] == 19 and out[1e-2][0] <= 4, (out[0.0][0], out[1e-2][0])  # 3 here
     assert out[1e-2][1] == out[0.0][1]
+
+
+def test_a_stage2_run_advanced_run_by_run_is_the_run_solved_at_once(iris_cache):
+    """Stage2Run, one barrier run at a time, gives solve_stage2's bits; stopped after its first
+    run it returns that run's trajectory as ``pruned``, having spent fewer iterations."""
+    from chddp_opt.bench import stage2_calls
+    from chddp_opt.result import StageStatus
+    from chddp_opt.stage2 import Stage2Run, solve_stage2
+
+    kwargs = stage2_calls([PROBLEMS / "box_easy.yaml"], SolveOptions(cache_dir=iris_cache))[0][2]
+    whole = solve_stage2(**kwargs)
+    run, counted = Stage2Run(**kwargs), []
+    while not run.finished:
+        counted.append(run.advance(1).runs)
+    stepped = run.result()
+    np.testing.assert_array_equal(stepped.ddp.ws, whole.ddp.ws)
+    assert (stepped.record.status, stepped.record.iterations) == (whole.record.status, whole.record.iterations)
+    assert counted[:-1] == list(range(1, whole.record.details["runs"]))  # the last advance ends it
+    assert whole.record.details["runs"] >= 3
+
+    first = Stage2Run(**kwargs).advance(1)
+    objective, xs = first.objective, first.xs
+    first.stop("a test stops it")
+    cut = first.result()
+    assert (cut.record.status, cut.record.reason, cut.record.details["runs"]) == (StageStatus.PRUNED, "a test stops it", 1)
+    assert cut.ddp.cost_terms["control"] + cut.ddp.cost_terms["goal"] == objective
+    np.testing.assert_array_equal(cut.ddp.xs, xs)
+    assert cut.record.iterations < whole.record.iterations
+
+
+def test_pruning_ends_only_stage2_runs_that_could_not_have_won(solved, iris_cache):
+    """box_homotopy: its costliest stage-2 run is pruned after its first barrier run. Solved
+    again with pruning off, every plan but that one is the same to the bit, the returned plan
+    too; that run, taken to its end, still costs over the winner (objective and with switching)
+    and took more iterations; pruned, its trajectory is still valid."""
+    from chddp_opt.evaluation import switching
+    from chddp_opt.pipeline import Context
+    from chddp_opt.result import StageStatus
+
+    path = PROBLEMS / "box_homotopy.yaml"
+    problem, pruned = solved(path)
+    full = solve(problem, SolveOptions(cache_dir=iris_cache, prune_ratio=None))
+    assert repr(pruned.cost) == repr(full.cost)
+    np.testing.assert_array_equal(pruned.us, full.us)
+    np.testing.assert_array_equal(pruned.modes, full.modes)
+    assert len(pruned.candidates) == len(full.candidates)
+    ctx = Context(problem, problem.make_system(), problem.environment(), None, SolveOptions())
+    total = lambda c: c.cost + switching(ctx.switch_cost, c.modes)
+    winner = min(total(c) for c in full.candidates if c.success)
+    cut = 0
+    for a, b in zip(pruned.candidates, full.candidates):
+        np.testing.assert_array_equal(a.modes, b.modes)
+        if a.stage2.record.status is StageStatus.PRUNED:
+            cut += 1
+            assert a.success and a.collision.collision_free
+            assert b.cost > winner and total(b) > winner, (b.cost, total(b), winner)
+            assert a.stage2.record.iterations < b.stage2.record.iterations
+        else:
+            assert repr(a.cost) == repr(b.cost)
+    assert cut >= 1
 
 
 def test_stage2_segment_slack_kernel_gives_numpys_bits():
