@@ -121,13 +121,13 @@ class SolveOptions:
         prune_ratio, prune_after: the stage-2 runs of a solve are compared after their first
             ``prune_after`` barrier runs: one whose trajectory then reaches the goal, and whose
             objective and objective plus switching cost are both over ``prune_ratio`` times the
-            lowest of those (each taken on its own, over the shortest seed's runs and its own
-            seed's), ends there (status ``pruned``; its valid trajectory is kept). It is then
+            lowest of those (each taken on its own, over the shortest seed's picked runs),
+            ends there (status ``pruned``; its valid trajectory is kept). It is then
             neither the plan the mode-sequence search starts from nor the one returned. A run
             that has not reached the goal is never pruned (its goal term can still fall
             50-fold). On 47 problems the runs that had reached the goal ended no lower than
             0.60 times their objective after the first barrier run, so at 2 a pruned run could
-            not have won; the plans were the same. None: off.
+            not have won; the plans were the same, bit for bit (README). None: off.
         weights: the original objective's weights.
         stage1, stage2, horizon: options of the stages and of the horizon rule.
         cache_dir: IRIS cache folder (None: no cache).
@@ -495,31 +495,34 @@ def stage2_plans(ctx: Context, seed_path: SeedPath, T: int, ref: np.ndarray, ent
     (:func:`stage2_picks`), and on as many more (lowest stage-1 objective first) while fewer than
     that succeeded; every stage-2 plan, in that order. work: as for :func:`solve_plans`.
 
-    The picked runs go to the pruning point together (or come ``started``, from
-    :func:`stage2_starts`); then each goes on unless it is pruned against the lowest of
-    ``anchor`` and their own checkpoints (:func:`_anchor`; ``SolveOptions.prune_ratio``).
+    Pruning (``SolveOptions.prune_ratio``): each run is compared with ``anchor``
+    (:func:`_anchor`; None: no pruning) at its pruning point. ``started``: the picked entries'
+    runs already at that point (:func:`stage2_starts`), whose own lowest then join the anchor.
     """
     picked, rest = stage2_picks(ctx, entries)
-    if started is None:
-        started = stage2_starts(ctx, T, ref, picked)
-    anchor = _anchor(ctx, started, picked, anchor)
+    if started is not None:
+        anchor = _anchor(ctx, started, picked, anchor)
 
     def end(e: Stage1Entry, run: Stage2Run | None) -> Candidate | None:
         if run is None:
             return None
         return replace(_end(ctx, seed_path, T, e.result, run, anchor), start=e.start)
 
+    def job(i: int, e: Stage1Entry) -> Candidate | None:
+        if started is not None and i < len(started):
+            return end(e, started[i])
+        return None if i > 0 and ctx.expired() else end(e, _start(ctx, T, e.result, ref))
+
     # the picked ones together, then batches of the rest, each as large as the successes still
     # missing: the one-by-one rule starts every one of them (a run adds at most one success);
     # plans are taken in order and end where that rule would have ended them
-    done = run_all(ctx, [lambda e=e, r=r: end(e, r) for e, r in zip(picked, started)])
+    done = run_all(ctx, [lambda i=i, e=e: job(i, e) for i, e in enumerate(picked)])
     used = 0
     while None not in done and used < len(rest):
         missing = len(picked) - sum(c.success for c in done)
         if missing <= 0:
             break
-        done += run_all(ctx, [lambda e=e: None if ctx.expired() else end(e, _start(ctx, T, e.result, ref))
-                              for e in rest[used:used + missing]])
+        done += run_all(ctx, [lambda e=e: job(len(picked), e) for e in rest[used:used + missing]])
         used += missing
     if work is not None:
         work["stage2"] = work.get("stage2", 0.0) + sum(c.stage2.record.seconds for c in done if c is not None)
@@ -909,8 +912,8 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
         return stage1_portfolio(ctx, sp, horizon(sp), starts=others, work=work, known=known), work
 
     # the shortest seed's stage-2 runs go to the pruning point beside the other seeds' stage 1;
-    # the lowest of them (a number fixed by then, so any number of threads prunes the same
-    # runs) then prunes every seed's stage-2 runs, which go on side by side
+    # the lowest of them (numbers fixed by then, so any number of threads prunes the same runs)
+    # is what every seed's stage-2 runs are pruned against, which then go on side by side
     picked0, _ = stage2_picks(ctx, entries0)
     out = run_all(ctx, [lambda: stage2_starts(ctx, T0, ref0, picked0)]
                   + [lambda k=k, sp=sp, kn=kn: other_stage1(k, sp, kn)
