@@ -876,8 +876,8 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     # the whole portfolio on the shortest seed; on the others plain HDDP and the start that gave
     # the shortest seed its lowest stage-1 objective. The other seeds' plain runs go beside the
     # portfolio (they need nothing from it); the shortest seed's stage-2 runs and the rest of the
-    # other seeds' stage 1 run side by side (it needs only the winning start), then every seed's
-    # stage 2 (pruned against the shortest seed's; see below).
+    # other seeds run side by side (their stage 1 needs only the winning start; their stage 2
+    # is pruned against the shortest seed's, see below).
     # the horizon search's plain stage-1 run at the chosen T is the portfolio's first run
     t, busy = time.perf_counter(), {}
     T0 = horizon(seeds[0])
@@ -904,36 +904,32 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     won = entries0[0].start
     others = [plain_start] + ([won] if won != plain_start else [])
 
-    def other_stage1(k: int, sp: SeedPath, known: dict | None) -> tuple | None:
+    # the shortest seed's stage-2 runs go to the pruning point together; the lowest of them
+    # (numbers fixed by then, so any number of threads prunes the same runs) is what every
+    # seed's stage-2 runs are pruned against: the other seeds' stage 2 waits for it (a waiting
+    # thread runs queued jobs meanwhile), their stage 1 does not
+    picked0, _ = stage2_picks(ctx, entries0)
+    anchor = threads.Later()
+
+    def first_seed() -> tuple[list, dict]:
+        work, started = {}, None
+        try:
+            started = stage2_starts(ctx, T0, ref0, picked0)
+        finally:  # set on every path: the other seeds wait for it
+            anchor.set(None if started is None else _anchor(ctx, started, picked0))
+        return stage2_plans(ctx, seeds[0], T0, ref0, entries0, work, started=started), work
+
+    def other_seed(k: int, sp: SeedPath, known: dict | None) -> tuple[list, dict] | None:
         # known: its plain run ({} when not made yet; None: the time limit stopped it)
         if known is None or expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
             return None
         work = {}
-        return stage1_portfolio(ctx, sp, horizon(sp), starts=others, work=work, known=known), work
-
-    # the shortest seed's stage-2 runs go to the pruning point beside the other seeds' stage 1;
-    # the lowest of them (numbers fixed by then, so any number of threads prunes the same runs)
-    # is what every seed's stage-2 runs are pruned against, which then go on side by side
-    picked0, _ = stage2_picks(ctx, entries0)
-    out = run_all(ctx, [lambda: stage2_starts(ctx, T0, ref0, picked0)]
-                  + [lambda k=k, sp=sp, kn=kn: other_stage1(k, sp, kn)
-                     for k, sp, kn in zip(range(2, len(seeds) + 1), seeds[1:], plains)])
-    started0, stage1s = out[0], out[1:]
-    anchor = _anchor(ctx, started0, picked0)
-
-    def first_seed() -> tuple[list, dict]:
-        work = {}
-        return stage2_plans(ctx, seeds[0], T0, ref0, entries0, work, started=started0), work
-
-    def other_seed(sp: SeedPath, s1: tuple | None) -> tuple[list, dict] | None:
-        if s1 is None:
-            return None
-        (ref, entries), work = s1
-        return stage2_plans(ctx, sp, horizon(sp), ref, entries, work, anchor), work
+        ref, entries = stage1_portfolio(ctx, sp, horizon(sp), starts=others, work=work, known=known)
+        return stage2_plans(ctx, sp, horizon(sp), ref, entries, work, anchor.get()), work
 
     candidates = []
-    for out in run_all(ctx, [first_seed] + [lambda sp=sp, s1=s1: other_seed(sp, s1)
-                                            for sp, s1 in zip(seeds[1:], stage1s)]):
+    for out in run_all(ctx, [first_seed] + [lambda k=k, sp=sp, kn=kn: other_seed(k, sp, kn)
+                                            for k, sp, kn in zip(range(2, len(seeds) + 1), seeds[1:], plains)]):
         if out is None:
             break
         candidates += out[0]

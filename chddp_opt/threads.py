@@ -19,7 +19,7 @@ import threading
 from collections import deque
 from collections.abc import Callable
 
-__all__ = ["Cancelled", "SYMBOLIC_LOCK", "lazy", "on_caller", "one_thread_per_solve", "run_all"]
+__all__ = ["Cancelled", "Later", "SYMBOLIC_LOCK", "lazy", "on_caller", "one_thread_per_solve", "run_all"]
 
 
 class lazy:  # noqa: N801 - used like functools.cached_property
@@ -139,6 +139,45 @@ class _Pool:
                 _serve(request)
             else:
                 self.run(item)
+
+
+class Later:
+    """A value one job sets once (:meth:`set`) and others wait for (:meth:`get`). A worker
+    waiting runs queued jobs meanwhile, so that it neither idles while work is queued nor waits
+    on a queued job that would set the value. The job that sets it must set it on every path
+    (``try``/``finally``): a waiter has nothing else to wake it. Outside a pool (one thread) the
+    value must be set before it is read."""
+
+    def __init__(self):
+        self._done = threading.Event()
+        self._value = None
+
+    def set(self, value) -> None:
+        self._value = value
+        self._done.set()
+        pool = getattr(_local, "pool", None)
+        if pool is not None:
+            with pool.cond:
+                pool.cond.notify_all()
+
+    def get(self):
+        pool = getattr(_local, "pool", None)
+        if pool is None or getattr(_local, "caller", False):
+            if not self._done.is_set():
+                raise RuntimeError("Later.get: not set, and no worker to wait on")
+            return self._value
+        while True:
+            with pool.cond:
+                while True:
+                    if self._done.is_set():
+                        return self._value
+                    if pool.cancelled:
+                        raise Cancelled()
+                    item = pool.take()
+                    if item is not None:
+                        break
+                    pool.cond.wait()
+            pool.run(item)
 
 
 def _serve(request) -> None:

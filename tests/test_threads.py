@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chddp_opt.threads import Cancelled, lazy, on_caller, run_all
+from chddp_opt.threads import Cancelled, Later, lazy, on_caller, run_all
 
 
 def test_results_in_order_and_equal_to_sequential():
@@ -57,6 +57,30 @@ def test_a_worker_waiting_on_a_nested_batch_runs_it_in_order():
 
     run_all([outer, lambda: release.wait(10)], 2)
     assert started == [0, 1, 2, 3, 4]
+
+
+def test_workers_waiting_for_a_later_value_run_the_queued_job_that_sets_it():
+    """Both workers wait for a value that only the third, queued job sets: they must run it
+    themselves (a plain wait would hang); the waiters get the value and the setter's result
+    is its own."""
+    later = Later()
+
+    def setter():
+        later.set(42)
+        return "set"
+
+    out = []
+    t = threading.Thread(target=lambda: out.append(run_all([later.get, later.get, setter], 2)), daemon=True)
+    t.start()
+    t.join(20)
+    assert out == [[42, 42, "set"]]
+
+
+def test_a_later_value_on_one_thread_must_be_set_before_it_is_read():
+    later = Later()
+    with pytest.raises(RuntimeError, match="not set"):
+        run_all([later.get, lambda: later.set(1)], 1)
+    assert run_all([lambda: later.set(2), later.get], 1) == [None, 2]
 
 
 def test_a_job_error_is_raised():
