@@ -7,7 +7,8 @@ nesting never deadlocks and no worker idles while work is queued. The thread tha
 outermost call runs no job: it waits, serving at once the requests workers hand it with
 :func:`on_caller`: building and compiling a model (the compiler must be a child process that
 the thread receiving Ctrl-C or SIGTERM can stop and clean up after; Python delivers signals to
-the main thread only). When that thread is interrupted, queued jobs are dropped, workers that
+the main thread only). :class:`Later` is a value one job sets and others wait for, running
+queued jobs meanwhile. When that thread is interrupted, queued jobs are dropped, workers that
 ask it for something get :class:`Cancelled`, the running jobs end (each within one stage run)
 and the interruption is raised again: nothing is left half-built.
 """

@@ -74,9 +74,12 @@ def test_signal_during_compilation_leaves_no_build_folders(tmp_path, sig, code):
     cc.write_text(f"#!/bin/sh\ntouch {marker}\nexec sleep 120\n")
     cc.chmod(0o755)
     cache = tmp_path / "cache"
+    # SIGINT at its default: a test run started in the background (`cmd &` in a script) has it
+    # ignored, and a child inherits that
     proc = subprocess.Popen(_chddp() + ["solve", str(MAZE), "--quiet"], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, cwd=str(ROOT),
-                            env=_env(CHDDP_CACHE=str(cache), CC=str(cc)))
+                            env=_env(CHDDP_CACHE=str(cache), CC=str(cc)),
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     _wait_for(marker, proc)
     assert list(cache.rglob("tmp*")), "the build folder should exist while compiling"
     proc.send_signal(sig)
