@@ -83,6 +83,36 @@ def test_a_later_value_on_one_thread_must_be_set_before_it_is_read():
     assert run_all([lambda: later.set(2), later.get], 1) == [None, 2]
 
 
+def test_a_worker_waiting_for_a_later_value_ends_when_the_caller_is_interrupted():
+    """The job that would set the value is interrupted on the caller (Ctrl-C while it
+    compiles) and, as it must, sets the value anyway; the worker waiting for it (here with
+    nothing queued to run) wakes with the value or, woken by the cancellation first, with
+    Cancelled, and everything ends within seconds."""
+    later, outcome = Later(), []
+
+    def interrupted():
+        raise KeyboardInterrupt
+
+    def setter():
+        time.sleep(0.2)  # the waiter is waiting by then
+        try:
+            on_caller(interrupted)
+        finally:
+            later.set(None)
+
+    def waiter():
+        try:
+            outcome.append(later.get())
+        except Cancelled:
+            outcome.append("cancelled")
+            raise
+
+    t = time.perf_counter()
+    with pytest.raises(KeyboardInterrupt):
+        run_all([setter, waiter], 2)
+    assert outcome in ([None], ["cancelled"]) and time.perf_counter() - t < 5
+
+
 def test_a_job_error_is_raised():
     def bad():
         raise ValueError("boom")
