@@ -546,6 +546,69 @@ def random_problems(systems=None, seeds: dict | None = None) -> list[dict]:
     return rows
 
 
+def pruning_study(problems=None) -> dict:
+    """Stage-2 pruning (``SolveOptions.prune_ratio``) checked: each problem (default: the shipped
+    ones, ``random_problem`` seeds 0-11 of box_pushing, dubins_gears and hybrid_integrator, and
+    ``box_easy`` at T = 800 and 1600; or (name, Problem) pairs) is solved on one thread with
+    pruning off, every stage-2 run's objective recorded after its first barrier run and at its
+    end, then with pruning on. Returns dict(rows=[per problem: same_plan (cost, modes and
+    success to the bit), pruned runs, candidates, seconds off and on], ratios=[final / first
+    objective of every run that reached the goal after its first barrier run, and ran more],
+    unreached=[the same for the runs that had not reached it])."""
+    from dataclasses import replace
+
+    from . import stage2
+    from .evaluation import goal_error
+    from .pipeline import SolveOptions, solve
+    from .problem import load_problem, random_problem
+    from .result import StageStatus
+
+    if problems is None:
+        problems = [(os.path.basename(p)[:-5], load_problem(p)) for p in shipped_problems()]
+        problems += [(f"{s}:{k}", random_problem(k, s)) for s in ("box_pushing", "dubins_gears", "hybrid_integrator")
+                     for k in range(12)]
+        problems += [(f"box_easy-T{T}", horizon_problem(T)) for T in (800, 1600)]
+    real, record = stage2._stage2_steps, []
+
+    def spy(system, x0, goal, tol, modes, *args, **kwargs):
+        steps, message, first = real(system, x0, goal, tol, modes, *args, **kwargs), None, None
+        while True:
+            try:
+                out = steps.send(message)
+            except StopIteration as end:
+                res = end.value
+                if first is not None and res.ddp is not None and res.record.details["runs"] > 1:
+                    final = res.ddp.cost_terms["control"] + res.ddp.cost_terms["goal"]
+                    record.append((first[0], final / first[1]))
+                return res
+            if first is None:
+                err = goal_error(system, out[2][-1], np.asarray(goal, float))
+                first = (bool(np.all(err <= np.asarray(tol, float) + 1e-9)), out[1])
+            message = yield out
+
+    rows, ratios, unreached = [], [], []
+    base = SolveOptions(workers=1)
+    for name, problem in problems:
+        record.clear()
+        stage2._stage2_steps = spy
+        try:
+            t = time.perf_counter()
+            off = solve(problem, replace(base, prune_ratio=None))
+            t_off = time.perf_counter() - t
+        finally:
+            stage2._stage2_steps = real
+        ratios += [r for reached, r in record if reached]
+        unreached += [r for reached, r in record if not reached]
+        t = time.perf_counter()
+        on = solve(problem, base)
+        t_on = time.perf_counter() - t
+        same = (repr(off.cost), off.success) == (repr(on.cost), on.success) and np.array_equal(off.modes, on.modes)
+        rows.append(dict(problem=name, same_plan=bool(same), cost=off.cost, candidates=len(on.candidates),
+                         pruned=sum(c.stage2.record.status is StageStatus.PRUNED for c in on.candidates),
+                         seconds_off=round(t_off, 3), seconds_on=round(t_on, 3)))
+    return dict(rows=rows, ratios=ratios, unreached=unreached)
+
+
 #: line-search variants compared by :func:`stage2_line_search` (DDPOptions fields)
 LINE_SEARCHES = {
     "tassa": dict(alpha_start="one", fraction_to_boundary=0.0),

@@ -164,3 +164,16 @@ def test_cold_start_compiles_once_and_the_second_command_nothing():
     assert fresh["success"] and warm["success"] and warm["cost"] == pytest.approx(fresh["cost"], rel=1e-12)
     assert fresh["libraries"] >= 1 and fresh["compile_s"] > 0
     assert warm["libraries"] == 0 and warm["compile_s"] == 0
+
+
+def test_pruning_study_finds_the_same_plan_and_the_ratio_that_makes_pruning_safe():
+    """box_homotopy: its costliest stage-2 run is pruned with the plan unchanged, and every run
+    that reached the goal after its first barrier run ended above half of that objective (what
+    makes a ratio of 2 safe)."""
+    from chddp_opt.problem import load_problem
+
+    path = bench.shipped_problems()[[p.endswith("box_homotopy.yaml") for p in bench.shipped_problems()].index(True)]
+    out = bench.pruning_study([("box_homotopy", load_problem(path))])
+    (row,) = out["rows"]
+    assert row["same_plan"] and row["pruned"] >= 1 and row["candidates"] >= 3
+    assert len(out["ratios"]) >= 3 and min(out["ratios"]) > 0.5
