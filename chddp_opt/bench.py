@@ -558,7 +558,7 @@ def pruning_study(problems=None) -> dict:
     from dataclasses import replace
 
     from . import stage2
-    from .evaluation import goal_error
+    from .evaluation import reaches_goal
     from .pipeline import SolveOptions, solve
     from .problem import load_problem, random_problem
     from .result import StageStatus
@@ -582,8 +582,7 @@ def pruning_study(problems=None) -> dict:
                     record.append((first[0], final / first[1]))
                 return res
             if first is None:
-                err = goal_error(system, out[2][-1], np.asarray(goal, float))
-                first = (bool(np.all(err <= np.asarray(tol, float) + 1e-9)), out[1])
+                first = (reaches_goal(system, out[2][-1], goal, tol), out[1])
             message = yield out
 
     rows, ratios, unreached = [], [], []

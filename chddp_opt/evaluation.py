@@ -16,7 +16,7 @@ from .environment import CollisionReport, Environment, check_trajectory
 from .objective import ObjectiveWeights, evaluate
 from .systems import HybridSystem
 
-__all__ = ["Score", "score", "goal_error", "mode_switches", "shortest_segment", "switch_matrix", "switching"]
+__all__ = ["Score", "score", "goal_error", "reaches_goal", "mode_switches", "shortest_segment", "switch_matrix", "switching"]
 
 
 def goal_error(system: HybridSystem, x: np.ndarray, goal: np.ndarray) -> np.ndarray:
@@ -25,6 +25,11 @@ def goal_error(system: HybridSystem, x: np.ndarray, goal: np.ndarray) -> np.ndar
     for i in system.angle_indices:
         e[i] = abs((x[i] - goal[i] + np.pi) % (2 * np.pi) - np.pi)
     return e
+
+
+def reaches_goal(system: HybridSystem, x: np.ndarray, goal: np.ndarray, tol: np.ndarray) -> bool:
+    """Every entry of :func:`goal_error` within the tolerance (1e-9 to spare)."""
+    return bool(np.all(goal_error(system, x, np.asarray(goal, float)) <= np.asarray(tol, float) + 1e-9))
 
 
 def mode_switches(modes: np.ndarray) -> int:
@@ -96,4 +101,4 @@ def score(system: HybridSystem, env: Environment, x0: np.ndarray, goal: np.ndarr
     err = goal_error(system, xs[-1], goal)
     report = check_trajectory(env, system.footprint, system.config(xs))
     return Score(xs=xs, cost=cost, cost_terms=terms, goal_error=err,
-                 reached_goal=bool(np.all(err <= np.asarray(tol) + 1e-9)), collision=report)
+                 reached_goal=reaches_goal(system, xs[-1], goal, tol), collision=report)

@@ -26,7 +26,7 @@ import numpy as np
 
 from . import threads
 from .environment import Environment
-from .evaluation import Score, goal_error, mode_switches, score, switch_matrix, switching
+from .evaluation import Score, mode_switches, reaches_goal, score, switch_matrix, switching
 from .files import number
 from .objective import ObjectiveWeights, evaluate
 from .paths import densify
@@ -484,8 +484,7 @@ def stage2_picks(ctx: Context, entries: list[Stage1Entry]) -> tuple[list[Stage1E
 def stage2_starts(ctx: Context, T: int, ref: np.ndarray, picked: list[Stage1Entry]) -> list:
     """The stage-2 runs of the picked entries, each advanced to the pruning point
     (:func:`_start`), on the solve's threads; None for one that the time limit kept from starting."""
-    return run_all(ctx, [lambda i=i, e=e: _start(ctx, T, e.result, ref) if i == 0 or not ctx.expired() else None
-                         for i, e in enumerate(picked)])
+    return run_all(ctx, [lambda i=i, e=e: _start(ctx, T, e.result, ref, i) for i, e in enumerate(picked)])
 
 
 def stage2_plans(ctx: Context, seed_path: SeedPath, T: int, ref: np.ndarray, entries: list[Stage1Entry],
@@ -511,7 +510,7 @@ def stage2_plans(ctx: Context, seed_path: SeedPath, T: int, ref: np.ndarray, ent
     def job(i: int, e: Stage1Entry) -> Candidate | None:
         if started is not None and i < len(started):
             return end(e, started[i])
-        return None if i > 0 and ctx.expired() else end(e, _start(ctx, T, e.result, ref))
+        return end(e, _start(ctx, T, e.result, ref, i))
 
     # the picked ones together, then batches of the rest, each as large as the successes still
     # missing: the one-by-one rule starts every one of them (a run adds at most one success);
@@ -578,9 +577,12 @@ def solve_candidate_fixed_modes(ctx: Context, seed_path: SeedPath, us: np.ndarra
     return _finish(ctx, seed_path, T, s1, ref)
 
 
-def _start(ctx: Context, T: int, s1: Stage1Result, ref: np.ndarray) -> Stage2Run:
+def _start(ctx: Context, T: int, s1: Stage1Result, ref: np.ndarray, i: int = 0) -> Stage2Run | None:
     """Stage 2 from a stage-1 result, advanced to the pruning point (``options.prune_after``
-    barrier runs; to its end when pruning is off)."""
+    barrier runs; to its end when pruning is off); None when it is not the first (``i > 0``) and
+    the time limit has passed."""
+    if i > 0 and ctx.expired():
+        return None
     system, problem, opts = ctx.system, ctx.problem, ctx.options
     x0, goal, tol = ctx.x0, np.asarray(problem.goal, float), np.asarray(problem.goal_tolerance, float)
     feas = Feasibility(system, ctx.env, ctx.regions, opts.stage2.region_test)
@@ -593,10 +595,8 @@ def _checkpoint(ctx: Context, run: Stage2Run | None, modes: np.ndarray) -> np.nd
     """A started stage-2 run's (objective, objective plus switching cost) when its trajectory
     reaches the goal, else (inf, inf): its goal term can still fall far, so it neither prunes
     nor is pruned."""
-    if run is None or run.objective is None:
-        return np.full(2, np.inf)
-    err = goal_error(ctx.system, run.xs[-1], np.asarray(ctx.problem.goal, float))
-    if not np.all(err <= np.asarray(ctx.problem.goal_tolerance, float) + 1e-9):
+    if run is None or run.objective is None or not reaches_goal(ctx.system, run.xs[-1], ctx.problem.goal,
+                                                                 ctx.problem.goal_tolerance):
         return np.full(2, np.inf)
     return np.array([run.objective, run.objective + switching(ctx.switch_cost, modes)])
 
