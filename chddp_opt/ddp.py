@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import numba as nb
 import numpy as np
 
-from .models import OCP, OCPData, knot_diff, terminal_diff
+from .models import KERNEL, OCP, OCPData, knot_diff, terminal_diff
 from .threads import lazy
 
 _GAINS_LOCK = threading.Lock()  # see DDPResult._gains
@@ -104,7 +104,7 @@ def _dims(n: int, m: int) -> tuple[tuple, tuple]:
     return (0,) * n, (0,) * m
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**KERNEL)
 def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, W, state, idx, max_iter, nshape, mshape):
     """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
 
@@ -254,7 +254,7 @@ def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, W, state, idx, max_ite
     return QP_OK
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**KERNEL)
 def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, no_eq, nshape, mshape) -> bool:
     """The knot QP's answer when it is the unconstrained Newton step (most knots): no equality,
     no bound active at d = 0 and the Newton point inside the bounds. Same arithmetic as _qp_ws

@@ -112,6 +112,15 @@ def row_major(J: ca.SX) -> ca.SX:
 # compiler: CasADi's virtual machine), or its library cannot be opened by ctypes, the mapped
 # CasADi functions are used instead (same numbers, slower).
 
+#: numba options of the kernels that allocate nothing (every array comes from the caller):
+#: compiled without numba's reference counting (NRT), which otherwise increments and decrements
+#: an atomic count for every array argument of every call and every view such as D[t], each
+#: knot. The per-knot QP calls spent 15 % of the stage-1 backward pass on it (0.85x the time
+#: without), and the counts were 13 % of a T = 1600 solve's samples (perf). Nothing is freed
+#: in them, so nothing changes but the count.
+KERNEL = dict(cache=True, nogil=True, _nrt=False)
+
+
 @intrinsic
 def _ccall(typingctx, fp, arg, res, iw, w, mem):
     """Call the C function at address ``fp`` with CasADi's calling convention (all int64:
@@ -129,12 +138,12 @@ def _ccall(typingctx, fp, arg, res, iw, w, mem):
     return sig, codegen
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**KERNEL)
 def _addr(a) -> np.int64:
     return np.int64(a.ctypes.data)
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**KERNEL)
 def knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t) -> int:
     """D[t] = diff(xs[t], ws[t], params[t]) through knot t's compiled library.
 
@@ -150,7 +159,7 @@ def knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t) -> int:
     return _ccall(ctx[c, 0], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[c, 1])
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**KERNEL)
 def terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT) -> int:
     """DT = terminal_diff(xs[-1], rT) through the first model's library (the terminal cost does
     not depend on which model a knot uses)."""
@@ -161,7 +170,7 @@ def terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT) -> int:
     return _ccall(ctx[0, 4], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[0, 5])
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**KERNEL)
 def native_rollout(ctx, index, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower, upper, params, rT,
                    xs, ws, lbuf, DT) -> float:
     """Closed-loop rollout through the compiled step and terminal functions (ctx, index: see
@@ -212,7 +221,7 @@ def native_rollout(ctx, index, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower
     return total
 
 
-@nb.njit(cache=True, nogil=True)
+@nb.njit(**KERNEL)
 def native_derivatives(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT) -> None:
     """All knot derivatives D (T, S) and the terminal ones DT about (xs (T+1, n), ws (T, m))."""
     for t in range(ws.shape[0]):
