@@ -117,7 +117,7 @@ def row_major(J: ca.SX) -> ca.SX:
 #: an atomic count for every array argument of every call and every view such as D[t], each
 #: knot. The per-knot QP calls spent 15 % of the stage-1 backward pass on it (0.85x the time
 #: without), and the counts were 13 % of a T = 1600 solve's samples (perf). Nothing is freed
-#: in them, so nothing changes but the count.
+#: in them, so nothing changes but the count (``_nrt`` is the flag numba's own helpers use).
 KERNEL = dict(cache=True, nogil=True, _nrt=False)
 
 
