@@ -8,7 +8,12 @@ system C compiler into a shared library named by a hash of the functions, and lo
 terminal derivatives) in one library: one compiler run per model, and subfunctions they share
 (a cost term called by several of them) are emitted once. Libraries are built at ``-O1``
 (:data:`OPT_FLAGS`): as fast as ``-O2`` at run time on this generated code, and it compiles
-30-50 % faster (SPEC 8; ``chddp_opt.bench.compile_flags`` measures it).
+30-50 % faster (SPEC 8). ``-fno-semantic-interposition`` lets the compiler inline the small
+helpers CasADi emits as exported functions (``casadi_sq``, ``casadi_fmax``), which were
+otherwise called through the PLT: 147 such calls in box pushing's stage-2 library, 5 % of the
+samples of a T = 1600 solve; a T = 1600 solve on one thread takes 0.87-0.90x the time, with
+the same bits (the same operations, inlined) and the same compile time. The flags are part of
+a library's name, so changing them rebuilds.
 
 What can go wrong, and what happens then (each at most one warning line, ``CompiledCodeWarning``):
 
@@ -57,7 +62,7 @@ STALE_BUILD_SECONDS = 3600.0
 COMPILE_TIMEOUT = 600.0
 _BUILD_PREFIX = "tmp-build-"
 #: optimisation flags of every build (``CHDDP_CFLAGS``, space separated, replaces them)
-OPT_FLAGS: tuple[str, ...] = ("-O1",)
+OPT_FLAGS: tuple[str, ...] = ("-O1", "-fno-semantic-interposition")
 
 _loaded: dict[str, list[ca.Function]] = {}
 _paths: dict[int, tuple[ca.Function, str]] = {}  # id(loaded function) -> (it, its library's path)
@@ -317,7 +322,7 @@ def compile_functions(fs: Sequence[ca.Function], name: str | None = None) -> lis
     if len({f.name() for f in fs}) != len(fs):
         raise ValueError("compile_functions: function names must be distinct")
     blob = fs[0].serialize() if len(fs) == 1 else "\n".join(f.name() + "=" + f.serialize() for f in fs)
-    key = hashlib.sha256(blob.encode()).hexdigest()[:20]
+    key = hashlib.sha256((" ".join(_flags()) + "\n" + blob).encode()).hexdigest()[:20]
     if key in _loaded:
         return list(_loaded[key])
     cc = _compiler()

@@ -426,16 +426,19 @@ def test_a_library_computing_one_function_wrongly_is_rebuilt_whole(fresh, monkey
 
 
 def test_build_flags_come_from_the_environment(fresh, monkeypatch, tmp_path):
-    """-O1 by default (SPEC 8: as fast as -O2 on this code, 30-50 % faster to compile);
-    CHDDP_CFLAGS replaces it."""
+    """-O1 -fno-semantic-interposition by default (SPEC 8: -O1 as fast as -O2 on this code,
+    30-50 % faster to compile); CHDDP_CFLAGS replaces them, and a library built with other flags
+    is another library (the same function is built again, not taken from the cache)."""
     seen = tmp_path / "args"
     real = shutil.which("gcc") or shutil.which("cc")
     if real is None:
         pytest.skip("needs a real C compiler")
     monkeypatch.setenv("CC", _script(tmp_path, "cc_log", f'echo "$@" >> {seen}\nexec {real} "$@"\n'))
-    compiled.compile_function(_probe_function("flags_default"))
+    compiled.compile_function(_probe_function("flags"))
     monkeypatch.setenv("CHDDP_CFLAGS", "-O0 -g0")
-    compiled.compile_function(_probe_function("flags_env"))
+    g = compiled.compile_function(_probe_function("flags"))
     first, second = seen.read_text().splitlines()
-    assert first.split()[0] == "-O1" and "-O2" not in first
+    assert first.split()[:2] == ["-O1", "-fno-semantic-interposition"] and "-O2" not in first
     assert second.split()[:2] == ["-O0", "-g0"]
+    assert len(list(compiled.cache_dir().glob("flags_*.so"))) == 2
+    _assert_computes(g, _probe_function("flags"))
