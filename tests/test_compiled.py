@@ -425,6 +425,30 @@ def test_a_library_computing_one_function_wrongly_is_rebuilt_whole(fresh, monkey
         _assert_computes(g, f)
 
 
+def test_the_default_flags_compute_what_plain_o1_computes_to_the_bit(fresh, monkeypatch):
+    """The default flags may only make the same operations cheaper (SPEC 8: the plans must not
+    depend on them): box pushing's stage-1 functions (dynamics of four modes by RK4, sines,
+    cosines, fmax in the simplex retraction) built with them and with plain -O1 give the same
+    bits on random inputs. A flag such as -ffast-math or -march=native (fused multiply-adds)
+    fails this."""
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("needs a real C compiler")
+    from chddp_opt import make_system
+    from chddp_opt.stage1 import Stage1Options, relaxed_model
+
+    fs = [f for f in relaxed_model(make_system("box_pushing"), Stage1Options()).sources[:3]]
+    default = compiled.compile_functions(fs, "bits")
+    monkeypatch.setenv("CHDDP_CFLAGS", "-O1")
+    plain = compiled.compile_functions(fs, "bits")
+    assert all(a is not f and b is not f for a, b, f in zip(default, plain, fs))  # both compiled
+    rng = np.random.default_rng(0)
+    for a, b in zip(default, plain):
+        for _ in range(50):
+            args = [2 * rng.standard_normal(a.size_in(i)) for i in range(a.n_in())]
+            for x, y in zip(a.call(args), b.call(args)):
+                np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
 def test_build_flags_come_from_the_environment(fresh, monkeypatch, tmp_path):
     """-O1 -fno-semantic-interposition by default (SPEC 8: -O1 as fast as -O2 on this code,
     30-50 % faster to compile); CHDDP_CFLAGS replaces them, and a library built with other flags
