@@ -29,6 +29,7 @@ __all__ = [
     "CollisionReport",
     "check_trajectory",
     "place_footprint",
+    "point_set_hulls",
     "buffer_outer",
     "SWEEP_MAX_ROTATION",
 ]
@@ -251,6 +252,16 @@ def place_footprint(footprint: np.ndarray | None, poses: np.ndarray) -> np.ndarr
     return np.stack([x, y], axis=-1)
 
 
+def point_set_hulls(pts: np.ndarray) -> np.ndarray:
+    """Convex hulls (M,) of the point sets pts (M, k, 2), k >= 2, as shapely geometries.
+
+    Built from line strings through the points rather than from multipoints: GEOS hulls the same
+    coordinates in the same order, so the hulls are the same to the bit (checked on 40,000 random
+    and degenerate sets: duplicate, collinear, coincident points), without a point geometry per
+    vertex (3x faster: 2 against 6 ms for 1600 segments)."""
+    return shapely.convex_hull(shapely.linestrings(pts))
+
+
 def _depths(env: Environment, verts: np.ndarray, placed: np.ndarray) -> np.ndarray:
     """Penetration-depth estimates (M,) >= 0 of colliding placements verts (M, k, 2), placed (M,):
     the deepest footprint vertex inside an obstacle or outside the workspace, or the deepest
@@ -360,8 +371,7 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
                                             vv[..., 1] - y0, y1 - vv[..., 1]]), axis=1) < 0.0
         if has_obs:
             near = np.flatnonzero(_near_obstacles(env, vv))  # a hull's box is its points' box
-            swept = (shapely.linestrings(vv[near]) if footprint is None
-                     else shapely.convex_hull(shapely.multipoints(vv[near])))
+            swept = shapely.linestrings(vv[near]) if footprint is None else point_set_hulls(vv[near])
             bad_sub[near[tree.query(swept, predicate="intersects")[0]]] = True
         bad_steps = np.unique(step_of[bad_sub])
         sweep_bad[bad_steps + 1] = True

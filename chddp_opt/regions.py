@@ -30,7 +30,7 @@ import shapely
 from shapely import Polygon
 from shapely.ops import unary_union
 
-from .environment import Environment, place_footprint
+from .environment import Environment, place_footprint, point_set_hulls
 from .files import atomic_path
 from .threads import lazy
 
@@ -630,7 +630,7 @@ def segment_separating_regions(env: Environment, verts: np.ndarray, pieces_per_s
         A = tuple(walls_A.copy() for _ in range(T))
         return RegionSet(A, tuple(walls_b.copy() for _ in range(T)), 0.0, 0.0, 0.0, n_iris=0), ok
     pairs = np.concatenate([verts[:-1], verts[1:]], axis=1)  # (T, 2k, 2)
-    hulls = shapely.convex_hull(shapely.multipoints(pairs))
+    hulls = point_set_hulls(pairs)
     k = pieces_per_segment
     nrm, off = np.zeros((T, k, 2)), np.zeros((T, k))
     full = np.ones(T, bool)  # rows that need every piece's distance

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import shapely
 
-from chddp_opt.environment import CollisionReport, Environment, check_trajectory, place_footprint
+from chddp_opt.environment import (CollisionReport, Environment, check_trajectory, place_footprint,
+                                  point_set_hulls)
 
 SQUARE = np.array([[-0.25, -0.25], [0.25, -0.25], [0.25, 0.25], [-0.25, 0.25]])
 
@@ -204,3 +205,20 @@ def test_rotating_200_poses_agree_with_dense_shapely(env):
     truth = not any(shapely.Polygon(v).intersects(o) for v in place_footprint(SQUARE, dense)
                     for o in env.obstacles)
     assert rep.collision_free == truth
+
+
+def test_point_set_hulls_are_the_multipoint_hulls_to_the_bit():
+    """The hulls from line strings (what the exact sweep check and the separating regions use)
+    are GEOS's hulls of the same points as a multipoint, coordinate for coordinate, on random
+    sets and on degenerate ones (a knot repeated, collinear points, one point repeated)."""
+    rng = np.random.default_rng(3)
+    for k in (1, 2, 4):
+        pts = rng.normal(size=(400, 2 * k, 2))
+        pts[:100, k:] = pts[:100, :k]
+        pts[100:200, :, 1] = 2 * pts[100:200, :, 0] + 1
+        pts[200:250] = pts[200:250, :1]
+        pts[250:300] = np.round(pts[250:300], 1)
+        ours, ref = point_set_hulls(pts), shapely.convex_hull(shapely.multipoints(pts))
+        assert np.array_equal(shapely.get_type_id(ours), shapely.get_type_id(ref))
+        for a, b in zip(ours, ref):
+            assert np.array_equal(shapely.get_coordinates(a), shapely.get_coordinates(b))
