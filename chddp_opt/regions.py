@@ -160,14 +160,19 @@ class RegionSet:
         regions, inverse = np.unique(index, return_inverse=True)
         rows = np.zeros((len(regions), 3 * faces))  # one row per region used, then one per index
         rows[:, 2 * faces:] = 1.0
-        for r, i in enumerate(regions):
-            A, b = self.A[i], self.b[i] - margin
-            if len(b) > faces:
+        counts = np.array([len(self.b[i]) for i in regions], int)
+        for c in np.unique(counts):  # the regions with c faces together (stage 2: one per segment)
+            at = np.flatnonzero(counts == c)
+            if c <= faces:
+                rows[at, :2 * c] = np.array([self.A[i] for i in regions[at]]).reshape(len(at), 2 * c)
+                rows[at, 2 * faces:2 * faces + c] = np.array([self.b[i] for i in regions[at]]) - margin
+                continue
+            for r in at:
+                A, b = self.A[regions[r]], self.b[regions[r]] - margin
                 centre = np.asarray(region_polygon(A, b).centroid.coords[0])
                 keep = np.argsort((b - A @ centre) / np.linalg.norm(A, axis=1))[:faces]
-                A, b = A[keep], b[keep]
-            rows[r, :2 * len(b)] = A.ravel()
-            rows[r, 2 * faces:2 * faces + len(b)] = b
+                rows[r, :2 * faces] = A[keep].ravel()
+                rows[r, 2 * faces:] = b[keep]
         return rows[inverse.reshape(-1)]
 
     def extended(self, A_new, b_new) -> "RegionSet":

@@ -211,6 +211,34 @@ def test_nearest_padded_and_extended():
     assert big.vertex_membership(np.array([[[4.5, 0.5]]])).tolist() == [[False, False, True]]
 
 
+def test_padded_rows_are_each_regions_own_rows_to_the_bit():
+    """Regions grouped by face count (how padded builds its rows) give each index exactly the
+    rows of its own region, as one region at a time: faces, offsets lowered by the margin,
+    padding; a region with more faces than the rows keeps the ones nearest its centroid."""
+    rng = np.random.default_rng(5)
+    A, b = [], []
+    for k in (3, 4, 6, 4, 9, 3, 6, 4):  # regular polygons about random centres: bounded regions
+        ang = np.sort(rng.uniform(0, 2 * np.pi, k)) if k > 4 else np.arange(k) * 2 * np.pi / k
+        n = np.stack([np.cos(ang), np.sin(ang)], axis=1)
+        A.append(n)
+        b.append(n @ rng.normal(size=2) + rng.uniform(0.5, 2.0, k))
+    reg = RegionSet(A=tuple(A), b=tuple(b), coverage=1.0, seconds=0.0, inflation=0.0)
+    index = rng.integers(0, len(A), 40)
+    faces, margin = 6, 0.05
+    rows = reg.padded(index, faces, margin)
+    for n, i in enumerate(index):
+        Ai, bi = A[i], b[i] - margin
+        if len(bi) > faces:
+            centre = np.asarray(region_polygon(Ai, bi).centroid.coords[0])
+            keep = np.argsort((bi - Ai @ centre) / np.linalg.norm(Ai, axis=1))[:faces]
+            Ai, bi = Ai[keep], bi[keep]
+        ref = np.zeros(3 * faces)
+        ref[2 * faces:] = 1.0
+        ref[:2 * len(bi)] = Ai.ravel()
+        ref[2 * faces:2 * faces + len(bi)] = bi
+        np.testing.assert_array_equal(rows[n], ref)
+
+
 @pytest.mark.parametrize("layout", ["random", "grid", "bars"])
 def test_segment_regions_use_the_nearest_pieces_in_order(layout):
     """segment_separating_regions among 64 squares (it measures exact distances only to the pieces
