@@ -14,7 +14,7 @@ $(VENV)/.installed: pyproject.toml
 # numba compiles the DDP kernels once per state/control size (3-4 s each, 20-40 s in all): done
 # here, for every size the shipped systems use, so that neither `make demo` nor a first
 # `chddp solve` pays it; redone when the kernels' source changes (numba's cache would be stale)
-$(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt/stage2.py
+$(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt/seeds.py chddp_opt/stage2.py
 	$(PY) -c "from chddp_opt import bench; print('numba kernels compiled (s per n x m):', bench.warm_up())"
 	touch $@
 

@@ -179,8 +179,10 @@ def warm_up(systems=None) -> dict:
     all registered), ahead of the first solve (``make install`` can run it); seconds per size.
     Later processes load them from numba's on-disk cache."""
     from .ddp import warm_up as warm
+    from .seeds import warm_up as warm_seeds
     from .stage2 import warm_up as warm_stage2
 
+    warm_seeds()
     warm_stage2()
     return {f"{n}x{m}": round(t, 3) for (n, m), t in warm(kernel_sizes(systems)).items()}
 

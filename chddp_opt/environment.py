@@ -150,7 +150,9 @@ class Environment:
         """Union of the inflated obstacles as one shapely geometry (may be empty)."""
         key = ("union", float(radius))
         if key not in self._cache:
-            self._cache[key] = unary_union(self.inflated_obstacles(radius))
+            union = unary_union(self.inflated_obstacles(radius))
+            shapely.prepare(union)  # every caller asks predicates of it (same answers, indexed)
+            self._cache[key] = union
         return self._cache[key]
 
     def free_space(self, radius: float = 0.0):

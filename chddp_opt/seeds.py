@@ -17,11 +17,13 @@ import itertools
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 import shapely
 from shapely import Polygon
 
 from .environment import Environment, buffer_outer
+from .models import KERNEL
 from .paths import polyline_length
 
 __all__ = ["SeedPath", "homotopy_paths", "visibility_graph", "rrt_path", "winding_angles", "path_is_free",
@@ -123,6 +125,41 @@ def _ring_nodes(env: Environment, radius: float) -> tuple[np.ndarray, np.ndarray
     return np.vstack(xy), np.vstack(prv), np.vstack(nxt), np.concatenate(ring_id)
 
 
+@nb.njit(**KERNEL)
+def _maybe_tangent(nodes, prv, nxt, ii, jj):
+    """The pairs i < j (in row-major order, into ii, jj; returns how many there are, which may
+    exceed their length: then only that many were written) whose segment does not clearly
+    separate a corner's ring neighbours: at corner k >= 2 the cross products of the direction
+    with the vectors to prev and next have the same sign when the line is tangent there; a
+    product below -1e-7 (normalised: the angle test's tolerance is 1e-9 rad, rounding 1e-15)
+    rejects. Start and goal (0, 1) have no condition. No trigonometry: a prefilter for the exact
+    test of :func:`_bitangent_pairs`."""
+    V = nodes.shape[0]
+    n = 0
+    for i in range(V):
+        xi, yi = nodes[i, 0], nodes[i, 1]
+        pxi = pyi = qxi = qyi = si = 0.0
+        if i >= 2:
+            pxi, pyi = prv[i - 2, 0] - xi, prv[i - 2, 1] - yi
+            qxi, qyi = nxt[i - 2, 0] - xi, nxt[i - 2, 1] - yi
+            si = np.hypot(pxi, pyi) * np.hypot(qxi, qyi)
+        for j in range(i + 1, V):
+            dx, dy = nodes[j, 0] - xi, nodes[j, 1] - yi
+            d2 = dx * dx + dy * dy
+            if i >= 2 and (dx * pyi - dy * pxi) * (dx * qyi - dy * qxi) < -1e-7 * d2 * si:
+                continue
+            if j >= 2:
+                pxj, pyj = prv[j - 2, 0] - nodes[j, 0], prv[j - 2, 1] - nodes[j, 1]
+                qxj, qyj = nxt[j - 2, 0] - nodes[j, 0], nxt[j - 2, 1] - nodes[j, 1]
+                sj = np.hypot(pxj, pyj) * np.hypot(qxj, qyj)
+                if (dx * pyj - dy * pxj) * (dx * qyj - dy * qxj) < -1e-7 * d2 * sj:
+                    continue
+            if n < ii.shape[0]:
+                ii[n], jj[n] = i, j
+            n += 1
+    return n
+
+
 def _bitangent_pairs(nodes: np.ndarray, prv: np.ndarray, nxt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Pairs (i < j) of nodes (V, 2) whose segment is tangent at both ends.
 
@@ -132,8 +169,9 @@ def _bitangent_pairs(nodes: np.ndarray, prv: np.ndarray, nxt: np.ndarray) -> tup
     e2 = next - corner (the corner's turn), or opposite: with a the angle of the cone's first
     edge (e1 for a left turn, e2 for a right one) and t the turn angle (< pi at a convex corner),
     iff (theta - a) mod pi <= t. The direction from j to i is theta + pi,
-    which has the same residue mod pi, so one angle per pair serves both ends. Evaluated for all
-    pairs at once by broadcasting (about 10 V x V array operations).
+    which has the same residue mod pi, so one angle per pair serves both ends. That test runs
+    on the pairs :func:`_maybe_tangent` keeps (about 1 % of the V (V - 1) / 2: four per pair
+    of obstacles and their near ties), which it never rejects where the test accepts.
     """
     V = len(nodes)
     a = np.zeros(V)
@@ -143,12 +181,26 @@ def _bitangent_pairs(nodes: np.ndarray, prv: np.ndarray, nxt: np.ndarray) -> tup
     a[2:] = np.arctan2(e1[:, 1], e1[:, 0]) + np.minimum(turn, 0.0)  # the cone's first edge
     t[2:] = np.abs(turn)
     tol = 1e-9  # radians: collinear neighbours count as tangent
-    x, y = nodes[:, 0], nodes[:, 1]
-    theta = np.arctan2(y[None, :] - y[:, None], x[None, :] - x[:, None])  # direction i -> j
-    ok = np.mod(theta - a[:, None] + tol, np.pi) <= t[:, None] + 2 * tol
-    ok &= np.mod(theta - a[None, :] + tol, np.pi) <= t[None, :] + 2 * tol
-    ii, jj = np.nonzero(np.triu(ok, 1))
-    return ii, jj
+    prv, nxt = prv.reshape(-1, 2), nxt.reshape(-1, 2)
+    cap = 8 * V + V * V // 100 + 64  # four per pair of obstacles and a margin; more runs it twice
+    while True:
+        ii, jj = np.empty(cap, np.int64), np.empty(cap, np.int64)
+        n = _maybe_tangent(nodes, prv, nxt, ii, jj)
+        if n <= cap:
+            break
+        cap = n
+    ii, jj = ii[:n], jj[:n]
+    d = nodes[jj] - nodes[ii]
+    theta = np.arctan2(d[:, 1], d[:, 0])  # direction i -> j
+    ok = np.mod(theta - a[ii] + tol, np.pi) <= t[ii] + 2 * tol
+    ok &= np.mod(theta - a[jj] + tol, np.pi) <= t[jj] + 2 * tol
+    return ii[ok], jj[ok]
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the seeds' kernel (``make install`` runs it)."""
+    _maybe_tangent(np.zeros((3, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(3, np.int64),
+                   np.zeros(3, np.int64))
 
 
 def visibility_graph(env: Environment, start_xy, goal_xy, inflation: float, bitangent: bool = True
@@ -184,15 +236,11 @@ def visibility_graph(env: Environment, start_xy, goal_xy, inflation: float, bita
     nodes = np.vstack([s[None], g[None], xy])
     n = len(nodes)
     ii, jj = _bitangent_pairs(nodes, prv, nxt) if bitangent else np.triu_indices(n, 1)
-    # the box is convex, so end points in it suffice; the obstacles: one spatial query
-    segs = shapely.linestrings(np.stack([nodes[ii], nodes[jj]], axis=1))
-    blocked = np.zeros(len(ii), dtype=bool)
-    comps = env.inflated_obstacles(inflation)
-    if comps and len(ii):
-        tree = shapely.STRtree(comps)
-        hit = tree.query(segs, predicate="intersects")
-        blocked[hit[0]] = True
-    ii, jj = ii[~blocked], jj[~blocked]
+    # the box is convex, so end points in it suffice; the obstacles: their union, prepared
+    # (indexed edges: 5x faster than a spatial query of the segments over the components)
+    if not obs.is_empty and len(ii):
+        blocked = shapely.intersects(obs, shapely.linestrings(np.stack([nodes[ii], nodes[jj]], axis=1)))
+        ii, jj = ii[~blocked], jj[~blocked]
     return nodes, np.stack([ii, jj], axis=1), np.linalg.norm(nodes[ii] - nodes[jj], axis=1)
 
 
@@ -225,9 +273,10 @@ def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int
     wgt = np.concatenate([lengths, lengths])
     dh_fwd = np.zeros((len(edges), len(refs)))
     if len(refs) and len(edges):
-        p = nodes[edges[:, 0], None, :] - refs[None]
-        q = nodes[edges[:, 1], None, :] - refs[None]
-        dh_fwd = np.arctan2(p[..., 0] * q[..., 1] - p[..., 1] * q[..., 0], np.sum(p * q, axis=-1))
+        a, b = nodes[edges[:, 0]], nodes[edges[:, 1]]  # (E, M) components, no (E, M, 2) arrays
+        px, py = a[:, 0, None] - refs[:, 0], a[:, 1, None] - refs[:, 1]
+        qx, qy = b[:, 0, None] - refs[:, 0], b[:, 1, None] - refs[:, 1]
+        dh_fwd = np.arctan2(px * qy - py * qx, px * qx + py * qy)
     dhs = np.concatenate([dh_fwd, -dh_fwd])
     order = np.argsort(src, kind="stable")
     src, dst, wgt, dhs = src[order], dst[order], wgt[order], dhs[order]
@@ -267,11 +316,12 @@ def homotopy_paths(env: Environment, start_xy, goal_xy, inflation: float, k: int
         if not us:
             continue
         hn = h[None, :] + dh  # (deg, M) signatures after each edge
+        kn = np.round(hn, _SIG_DECIMALS)  # their keys, as key_of rounds them, all at once
         for i, u in enumerate(us):
             if u in path:  # simple paths only in the graph; a class that needs loops is long
                 continue
             hu = hn[i]
-            ku = (u, key_of(hu))
+            ku = (u, kn[i].tobytes())
             cu = cost + ws_[i]
             if ku in closed or cu >= best_cost.get(ku, math.inf):
                 continue
@@ -322,8 +372,7 @@ def _rrt(env, start_xy, goal_xy, inflation, time_limit, ob, og) -> SeedPath | No
     bounds.setHigh(1, y1 - inflation)
     space.setBounds(bounds)
     space.setLongestValidSegmentFraction(1.0 / 500.0)
-    obs = env.obstacle_union(inflation)
-    shapely.prepare(obs)
+    obs = env.obstacle_union(inflation)  # prepared by the environment
 
     def valid(state) -> bool:
         x, y = state[0], state[1]

@@ -153,6 +153,40 @@ def test_bitangent_pairs_match_a_direct_tangency_check():
     assert 0 < len(want) < V * (V - 1) // 2 // 2  # the test prunes, and keeps some
 
 
+def _all_pairs_angle_test(nodes, prv, nxt):
+    """The angle-residue test on all V x V pairs at once (how _bitangent_pairs ran before its
+    prefilter): the reference its pairs must equal, to the pair."""
+    V = len(nodes)
+    a, t = np.zeros(V), np.full(V, np.pi)
+    e1, e2 = nodes[2:] - prv, nxt - nodes[2:]
+    turn = np.arctan2(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0], np.sum(e1 * e2, axis=1))
+    a[2:], t[2:] = np.arctan2(e1[:, 1], e1[:, 0]) + np.minimum(turn, 0.0), np.abs(turn)
+    theta = np.arctan2(nodes[None, :, 1] - nodes[:, None, 1], nodes[None, :, 0] - nodes[:, None, 0])
+    ok = np.mod(theta - a[:, None] + 1e-9, np.pi) <= t[:, None] + 2e-9
+    ok &= np.mod(theta - a[None, :] + 1e-9, np.pi) <= t[None, :] + 2e-9
+    return np.nonzero(np.triu(ok, 1))
+
+
+@pytest.mark.parametrize("n", [5, 30])
+def test_the_prefilter_drops_no_bitangent_pair(n):
+    """On real obstacle corners (buffered squares: collinear neighbours, the tolerance's cases)
+    the prefiltered test keeps exactly the pairs of the all-pairs angle test, in its order; and
+    the prefilter's count past a full buffer is the count a large buffer gets."""
+    from chddp_opt.seeds import _bitangent_pairs, _maybe_tangent, _ring_nodes
+
+    env, s, g, infl = _field(n)
+    xy, prv, nxt, _ = _ring_nodes(env, infl * 1.01)
+    nodes = np.vstack([s, g, xy])
+    ii, jj = _bitangent_pairs(nodes, prv, nxt)
+    ri, rj = _all_pairs_angle_test(nodes, prv, nxt)
+    assert np.array_equal(ii, ri) and np.array_equal(jj, rj)
+    big_i, big_j = np.zeros(len(nodes) ** 2, np.int64), np.zeros(len(nodes) ** 2, np.int64)
+    total = _maybe_tangent(nodes, prv, nxt, big_i, big_j)
+    small_i, small_j = np.zeros(7, np.int64), np.zeros(7, np.int64)
+    assert _maybe_tangent(nodes, prv, nxt, small_i, small_j) == total >= len(ii) > 7
+    assert np.array_equal(small_i, big_i[:7]) and np.array_equal(small_j, big_j[:7])
+
+
 def test_seeds_in_a_50_obstacle_field():
     """50 squares: three distinct classes, shortest first, exactly clear of the inflated
     obstacles, through a graph with far fewer edges than node pairs."""

@@ -210,9 +210,7 @@ class _Propagator:
         self.table: dict = {}
         self.extensions = 0
         self.exact_checks = 0
-        self.obstacles = env.obstacle_union(0.0)
-        if not self.obstacles.is_empty:
-            shapely.prepare(self.obstacles)
+        self.obstacles = env.obstacle_union(0.0)  # prepared by the environment
         self.radius = space.system.circumradius
 
     def _safe_steps(self, P: np.ndarray) -> int:
