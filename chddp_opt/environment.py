@@ -16,6 +16,7 @@ Design choices (documented here because other modules rely on them):
 from __future__ import annotations
 
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Sequence
 
@@ -150,8 +151,17 @@ class Environment:
         """Union of the inflated obstacles as one shapely geometry (may be empty)."""
         key = ("union", float(radius))
         if key not in self._cache:
-            union = unary_union(self.inflated_obstacles(radius))
-            shapely.prepare(union)  # every caller asks predicates of it (same answers, indexed)
+            self._cache[key] = unary_union(self.inflated_obstacles(radius))
+        return self._cache[key]
+
+    def prepared_union(self, radius: float = 0.0):
+        """:meth:`obstacle_union`, prepared (indexed edges: much faster predicates, the same
+        answers), as this thread's own copy: GEOS's prepared geometries change inside while
+        they answer (its issue 825), and shapely releases the GIL, so threads must not share one."""
+        key = ("prepared union", float(radius), threading.get_ident())
+        if key not in self._cache:
+            union = shapely.from_wkb(shapely.to_wkb(self.obstacle_union(radius)))  # an exact copy
+            shapely.prepare(union)
             self._cache[key] = union
         return self._cache[key]
 

@@ -239,7 +239,8 @@ def visibility_graph(env: Environment, start_xy, goal_xy, inflation: float, bita
     # the box is convex, so end points in it suffice; the obstacles: their union, prepared
     # (indexed edges: 5x faster than a spatial query of the segments over the components)
     if not obs.is_empty and len(ii):
-        blocked = shapely.intersects(obs, shapely.linestrings(np.stack([nodes[ii], nodes[jj]], axis=1)))
+        segs = shapely.linestrings(np.stack([nodes[ii], nodes[jj]], axis=1))
+        blocked = shapely.intersects(env.prepared_union(inflation), segs)
         ii, jj = ii[~blocked], jj[~blocked]
     return nodes, np.stack([ii, jj], axis=1), np.linalg.norm(nodes[ii] - nodes[jj], axis=1)
 
@@ -372,7 +373,7 @@ def _rrt(env, start_xy, goal_xy, inflation, time_limit, ob, og) -> SeedPath | No
     bounds.setHigh(1, y1 - inflation)
     space.setBounds(bounds)
     space.setLongestValidSegmentFraction(1.0 / 500.0)
-    obs = env.obstacle_union(inflation)  # prepared by the environment
+    obs = env.prepared_union(inflation)
 
     def valid(state) -> bool:
         x, y = state[0], state[1]

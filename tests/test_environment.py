@@ -222,3 +222,32 @@ def test_point_set_hulls_are_the_multipoint_hulls_to_the_bit():
         assert np.array_equal(shapely.get_type_id(ours), shapely.get_type_id(ref))
         for a, b in zip(ours, ref):
             assert np.array_equal(shapely.get_coordinates(a), shapely.get_coordinates(b))
+
+
+def test_prepared_union_is_each_threads_own_exact_copy():
+    """GEOS's prepared geometries are not safe to share between threads: each thread gets its
+    own prepared copy of the union (the same coordinates, the same answers on random segments),
+    and the shared union itself stays unprepared."""
+    import threading
+
+    env = Environment(((0, 0), (10, 10)), (shapely.box(2, 2, 4, 4), shapely.box(6, 5, 8, 9),
+                                           shapely.Polygon([(1, 6), (3, 9), (4, 6.5)])))
+    got = {}
+
+    def grab(name):
+        got[name] = env.prepared_union(0.25)
+
+    threads = [threading.Thread(target=grab, args=(i,)) for i in range(2)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    grab("main")
+    assert len({id(g) for g in got.values()}) == 3 and env.prepared_union(0.25) is got["main"]
+    union = env.obstacle_union(0.25)
+    assert not shapely.is_prepared(union) and all(shapely.is_prepared(g) for g in got.values())
+    assert all(shapely.to_wkb(g) == shapely.to_wkb(union) for g in got.values())
+    rng = np.random.default_rng(0)
+    segs = shapely.linestrings(rng.uniform(0, 10, (500, 2, 2)))
+    assert np.array_equal(shapely.intersects(got["main"], segs), shapely.intersects(union, segs))
+    assert 50 < shapely.intersects(union, segs).sum() < 450

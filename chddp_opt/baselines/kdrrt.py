@@ -210,7 +210,7 @@ class _Propagator:
         self.table: dict = {}
         self.extensions = 0
         self.exact_checks = 0
-        self.obstacles = env.obstacle_union(0.0)  # prepared by the environment
+        self.obstacles = env.prepared_union(0.0)
         self.radius = space.system.circumradius
 
     def _safe_steps(self, P: np.ndarray) -> int:
