@@ -306,13 +306,19 @@ def _quiet_libraries() -> Iterator[None]:
         warnings.showwarning = old_show
 
 
+def _errors_only(record) -> bool:
+    return record.levelno >= 40  # logging.ERROR
+
+
 def _quiet_native_logs() -> None:
-    """Drake logs through spdlog straight to stderr (OMPL's level is set by seeds.py itself)."""
-    try:
-        from pydrake.common import set_log_level
-        set_log_level("err")
-    except Exception:  # noqa: BLE001 - Drake absent or without logging control
-        pass
+    """Only errors from Drake (OMPL's level is set by seeds.py itself). Drake's C++ log goes to
+    the Python logger "drake" (its own level pydrake resets when imported, so a filter), set here
+    without importing pydrake: a solve whose regions are cached never does (0.03 s)."""
+    import logging
+
+    drake = logging.getLogger("drake")
+    if _errors_only not in drake.filters:
+        drake.addFilter(_errors_only)
 
 
 @contextmanager

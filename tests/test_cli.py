@@ -643,3 +643,15 @@ def test_issue_inputs_exit_2_in_process(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
     rc, _, err = _cli(["solve", tmp_path], capsys)  # a folder as the problem path
     assert rc == 2 and "not a regular file" in _one_stderr_line(err)
+
+
+def test_drake_is_quieted_without_importing_it():
+    """The CLI keeps only Drake's errors through the Python logger Drake's C++ log goes to, so
+    that a solve whose regions are cached does not import pydrake for it; it holds after pydrake
+    is imported (which resets that logger's level)."""
+    code = ("import sys, logging; from chddp_opt import cli; cli._quiet_native_logs(); "
+            "print('pydrake' in sys.modules); import pydrake.common; "
+            "log = logging.getLogger('drake'); log.warning('W-dropped'); log.error('E-kept')")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert run.stdout.split() == ["False"]
+    assert "E-kept" in run.stderr and "W-dropped" not in run.stderr
