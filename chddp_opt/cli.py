@@ -604,5 +604,30 @@ def main(argv: list[str] | None = None) -> int:
             return EXIT_INTERNAL
 
 
+def run() -> None:
+    """The ``chddp`` command: :func:`main`, then the exit without the interpreter's teardown.
+
+    Tearing down CasADi's, numba's and LLVM's objects took 0.13-0.15 s of a 1.8 s
+    ``chddp solve`` (every file is written and closed by then). The exit handlers still run
+    (logging, multiprocessing and temporary folders register theirs there); the exit status is
+    what ``sys.exit(main())`` gives."""
+    import atexit
+
+    try:
+        code = main()
+    except SystemExit as e:  # argparse: --help, usage errors
+        code = e.code
+    if code is not None and not isinstance(code, int):
+        _err(str(code))
+        code = 1
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):  # a closed pipe or stream: nothing more can reach it
+            pass
+    atexit._run_exitfuncs()
+    os._exit(code or 0)
+
+
 if __name__ == "__main__":
-    sys.exit(main())
+    run()

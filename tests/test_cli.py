@@ -655,3 +655,16 @@ def test_drake_is_quieted_without_importing_it():
     run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert run.stdout.split() == ["False"]
     assert "E-kept" in run.stderr and "W-dropped" not in run.stderr
+
+
+@pytest.mark.parametrize("argv, code", [(["--help"], 0), (["bogus"], 2), (["solve", "missing.yaml"], 2)])
+def test_the_command_exits_with_mains_status_and_runs_exit_handlers(argv, code):
+    """``chddp`` (``cli.run``) skips the interpreter's teardown, not the exit handlers: the status
+    is main's (argparse's for --help and usage errors), the buffered output arrives, and a
+    handler registered during the run still runs."""
+    script = ("import atexit, sys; from chddp_opt import cli; "
+              "atexit.register(lambda: print('handler ran')); "
+              f"sys.argv = ['chddp'] + {argv!r}; print('x' * 100000, end=''); cli.run()")
+    run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
+    assert run.returncode == code
+    assert run.stdout.startswith("x" * 100000) and run.stdout.rstrip().endswith("handler ran")
