@@ -315,7 +315,10 @@ p = load_problem(sys.argv[1])
 r = solve(p, SolveOptions(cache_dir=sys.argv[2]))
 t2 = time.perf_counter()
 print(json.dumps(dict(import_s=t1 - t0, solve_s=t2 - t1, success=r.success, cost=r.cost,
-                      timings=r.timings, compile_s=sum(builds), libraries=len(builds))))
+                      timings=r.timings, compile_s=sum(builds), libraries=len(builds))), flush=True)
+import atexit, os
+atexit._run_exitfuncs()
+os._exit(0)  # as the chddp command ends (cli.run): no interpreter teardown
 """
 
 _WARM_UP_SCRIPT = """
@@ -339,7 +342,7 @@ def cold_start(path: str | None = None, python: str | None = None, install: bool
       second command).
 
     Wall seconds of the imports, of the solve and of the whole process (the interpreter's start
-    included)."""
+    included; its teardown skipped, as the ``chddp`` command skips it)."""
     import json
     import subprocess
     import sys
