@@ -5,6 +5,7 @@
     chddp bench speed [--json]
     chddp bench pipeline [--json] [--runs N] [PROBLEM.yaml ...]
     chddp bench quality [--json] [PROBLEM.yaml ...]
+    chddp bench scaling [--json] [--runs N] [--obstacles N,...] [--horizons T,...]
     chddp compare PROBLEM.yaml [...] [--methods M,...] [--seeds N] [--workers N] [--out DIR]
     chddp simulate RESULT.json [--problem P.yaml] [--disturbance NAME=VALUE ...] [--rollouts N]
                    [--seed S] [--baseline OTHER.json ...] [--barrier-mu MU ...] [--plot OUT.png] [--json]
@@ -96,6 +97,18 @@ def _int_in(bounds: tuple[int, int]):
 _seed = _int_in(SEED_RANGE)
 
 
+def _sizes(text: str) -> tuple[int, ...]:
+    """argparse type: comma-separated positive integers, in increasing order ('' for none)."""
+    parts = [p.strip() for p in text.split(",") if p.strip()]
+    try:
+        sizes = tuple(int(p) for p in parts)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected comma-separated integers, got {text!r}") from None
+    if any(v < 1 for v in sizes) or list(sizes) != sorted(set(sizes)):
+        raise argparse.ArgumentTypeError(f"expected increasing positive integers, got {text!r}")
+    return sizes
+
+
 def _time_limit(text: str) -> float:
     try:
         v = float(text)
@@ -125,9 +138,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     s.set_defaults(func=_solve)
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("which", choices=("speed", "pipeline", "quality"))
+    b.add_argument("which", choices=("speed", "pipeline", "quality", "scaling"))
     b.add_argument("--json", action="store_true")
-    b.add_argument("--runs", type=int, default=5)
+    b.add_argument("--runs", type=_int_in((1, 1000)), default=None, metavar="N",
+                   help="repeats per problem or size (default: pipeline 5, scaling 1)")
+    b.add_argument("--obstacles", type=_sizes, default=(5, 10, 20, 30, 50), metavar="N,N,...",
+                   help="scaling: obstacle counts of the 20 m field ('' for none)")
+    b.add_argument("--horizons", type=_sizes, default=(100, 200, 400, 800, 1600), metavar="T,T,...",
+                   help="scaling: horizons of box_easy ('' for none)")
     b.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     b.add_argument("problems", nargs="*")
     b.set_defaults(func=_bench)
@@ -542,7 +560,9 @@ def _bench(args) -> int:
                      f"{r.get('gap_exact_pct', float('nan')):>13.3f}  "
                      f"{r.get('regions_ipopt_collision_free')}/{r.get('exact_ipopt_collision_free')}")
         return EXIT_SOLVED
-    rows = bench.pipeline(args.problems or None, runs=args.runs)
+    if args.which == "scaling":
+        return _bench_scaling(args, bench)
+    rows = bench.pipeline(args.problems or None, runs=args.runs or 5)
     if args.json:
         _out(json.dumps(rows))
     else:
@@ -553,6 +573,30 @@ def _bench(args) -> int:
                  f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f} "
                  f"{r.get('one_thread_median_s', math.nan):>8.2f} {r.get('thread_speedup', math.nan):>7.2f}  "
                  f"{r['success'] and r.get('same_result', True)}")
+    return EXIT_SOLVED
+
+
+def _bench_scaling(args, bench) -> int:
+    """Whole-pipeline time against the obstacle count and the horizon, with the fitted exponents."""
+    try:
+        out = bench.scaling(obstacles=args.obstacles, horizons=args.horizons, runs=args.runs or 1)
+    except ValueError as e:  # the field cannot hold that many squares
+        _err(_one_line(f"chddp: {e}"))
+        return EXIT_BAD_INPUT
+    if args.json:
+        _out(json.dumps(out))
+        return EXIT_SOLVED
+    parts = ("total", "seed", "regions", "stage1", "stage2")
+    for key, label in (("obstacles", "N"), ("horizon", "T")):
+        if key not in out:
+            continue
+        _out(f"{label:>5} " + " ".join(f"{p + ' s':>9}" for p in parts) + "  (minimum; median)  success")
+        for r in out[key]:
+            size = r["obstacles" if key == "obstacles" else "T"]
+            _out(f"{size:>5} " + " ".join(f"{r[p + '_min_s']:>9.3f}" for p in parts)
+                 + f"  ({r['total_median_s']:.3f})  {r['success']}")
+        exps = out["exponents"][key]
+        _out(f"time ~ {label}^p: " + ", ".join(f"{p} {exps[p]}" for p in parts))
     return EXIT_SOLVED
 
 

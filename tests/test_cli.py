@@ -668,3 +668,18 @@ def test_the_command_exits_with_mains_status_and_runs_exit_handlers(argv, code):
     run = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert run.returncode == code
     assert run.stdout.startswith("x" * 100000) and run.stdout.rstrip().endswith("handler ran")
+
+
+def test_bench_scaling_prints_rows_and_exponents(capsys):
+    """`chddp bench scaling`: one row per size with the pipeline's parts (minimum <= median),
+    the fitted exponents; sizes that do not fit, or are not increasing, exit 2 in one line."""
+    assert main(["bench", "scaling", "--obstacles", "2,4", "--horizons", "", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert "horizon" not in out and [r["obstacles"] for r in out["obstacles"]] == [2, 4]
+    for r in out["obstacles"]:
+        assert r["success"] and 0 < r["total_min_s"] <= r["total_median_s"]
+        assert r["seed_min_s"] + r["regions_min_s"] + r["stage1_min_s"] <= r["total_min_s"] + 1e-9
+    assert set(out["exponents"]["obstacles"]) == {"seed", "regions", "stage1", "stage2", "total"}
+    for argv in (["--obstacles", "4,2"], ["--obstacles", "500", "--horizons", ""], ["--runs", "0"]):
+        rc, _, err = _cli(["bench", "scaling", *argv], capsys)
+        assert rc == 2 and _one_stderr_line(err).startswith("chddp: ")
