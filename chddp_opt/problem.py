@@ -95,7 +95,8 @@ class ProblemError(ValueError):
     """
 
     def __init__(self, field: str, detail: str):
-        self.field = str(field)
+        # one line, always: control characters (a key "\n" in a YAML mapping) as their escapes
+        self.field = "".join(c if c.isprintable() else repr(c)[1:-1] for c in str(field))
         self.detail = " ".join(str(detail).split())  # one line, always
         super().__init__(f"{self.field}: {self.detail}")
 
@@ -610,7 +611,8 @@ def parse_problem(mapping: Any, name: str | None = None, path: str | None = None
     for k, v in params.items():
         if not isinstance(k, str):
             raise ProblemError("system_params", f"keys must be strings, got {_short(k)}")
-        checked[k] = _param(v, defaults.get(k, _NO_DEFAULT), f"system_params.{k}")
+        name = f"system_params.{k}" if k.isidentifier() else f"system_params[{_short(k, 40)}]"
+        checked[k] = _param(v, defaults.get(k, _NO_DEFAULT), name)
     params = checked
 
     # dt

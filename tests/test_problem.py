@@ -506,6 +506,10 @@ SYSTEM_LIMIT_CASES = [
     ("modes 100000", "hybrid_integrator", {"modes": 100000}, "system_params.modes"),
     ("modes 1e308", "hybrid_integrator", {"modes": 1e308}, "system_params.modes"),
     ("max_speed 1e308", "hybrid_integrator", {"max_speed": 1e308}, "system_params.max_speed"),
+    # a key that is not a name is quoted, control characters escaped (fuzzing found "\n" split
+    # the message over two lines)
+    ("key a newline", "box_pushing", {"\n": None}, "system_params['\\n']"),
+    ("key with a space", "box_pushing", {"a b": None}, "system_params['a b']"),
 ]
 
 
