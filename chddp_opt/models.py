@@ -34,7 +34,7 @@ import functools
 import threading
 import warnings
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import casadi as ca
 import numba as nb
@@ -308,17 +308,31 @@ def native_function(f: ca.Function) -> NativeFunction | None:
 
 class _Library:
     """Source functions compiled together into one library the first time any is needed
-    (:func:`chddp_opt.compiled.compile_functions`); thread-safe."""
+    (:func:`chddp_opt.compiled.compile_functions`); thread-safe. ``sources``: the functions,
+    or a zero-argument function that builds them when first needed (a model that fixes a
+    layout and is rarely evaluated, so that no solve pays for its symbolic build)."""
 
-    def __init__(self, name: str, sources: list[ca.Function]):
+    def __init__(self, name: str, sources: list[ca.Function] | Callable[[], list[ca.Function]]):
         self.name = name
-        self.sources = list(sources)
+        self._make = sources if callable(sources) else None
+        self._sources = None if callable(sources) else list(sources)
         self._out: list[ca.Function] | None = None
         self._lock = threading.Lock()
 
     @property
     def compiled(self) -> bool:
         return self._out is not None
+
+    @property
+    def sources(self) -> list[ca.Function]:
+        if self._sources is None:
+            on_caller(self._make_sources)
+        return self._sources
+
+    def _make_sources(self) -> None:
+        with SYMBOLIC_LOCK:
+            if self._sources is None:
+                self._sources = list(self._make())
 
     def functions(self) -> list[ca.Function]:
         if self._out is None:
@@ -710,6 +724,26 @@ def build_models(name: str, x: ca.SX, w: ca.SX, r: ca.SX, fs: list[ca.SX], runni
                            terminal_term_names=tuple(terminal), simplex=simplex, library=library,
                            terms_library=terms_library, slots=(d, st, tdiff_slot), offsets=dict(offsets))
                  for i, (d, st) in enumerate(slots_of))
+
+
+def deferred_model(layout: KnotModel, name: str, build: Callable[[], KnotModel]) -> KnotModel:
+    """The model ``build()`` returns, with the layout of ``layout`` (which it must have), built
+    only when one of its functions is first needed: for a model that fixes an OCP's layout and
+    serves CasADi's mapped fallback while the knots call ``models`` (see :class:`OCP`), so that
+    a solve does not pay for its symbolic build (40 ms for box pushing's stage 2)."""
+    made: list[KnotModel] = []
+
+    def model() -> KnotModel:  # on the calling thread, under SYMBOLIC_LOCK (_Library)
+        if not made:
+            md = build()
+            if not md.same_layout(layout) or md.slots != (0, 1, 2):
+                raise ValueError(f"deferred_model: {name} does not have the layout it was given")
+            made.append(md)
+        return made[0]
+
+    return replace(layout, name=name, library=_Library(name, lambda: model().library.sources),
+                   terms_library=_Library(f"{name}_terms", lambda: model().terms_library.sources),
+                   slots=(0, 1, 2), offsets=dict(layout.offsets), _maps={}, _lock=threading.Lock())
 
 
 def build_model(name: str, x: ca.SX, w: ca.SX, r: ca.SX, f: ca.SX, running: dict,

@@ -34,7 +34,7 @@ import numpy as np
 
 from .ddp import DDPOptions, DDPResult, solve_ddp
 from .environment import CollisionReport, Environment, check_trajectory, place_footprint
-from .models import OCP, CallTerm, KnotModel, build_model, build_models, model_cache
+from .models import OCP, CallTerm, KnotModel, build_model, build_models, deferred_model, model_cache
 from .objective import ObjectiveWeights, control_cost, goal_cost, one_hot
 from .regions import (RegionSet, RegionTest, obstacle_pieces, patch_regions, segment_regions,
                       segment_separating_regions, workspace_halfspaces)
@@ -309,11 +309,15 @@ def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeig
     numbers. The region terms are calls per chunk of faces (``REGION_CHUNK``) with
     hand-written derivatives, skipped where the chunk is padding (see ``_chunk_functions``).
     """
+    family = _stage2_family(system, weights, faces)
     if mode is not None:
         if not 0 <= mode < system.n_modes:
             raise ValueError(f"mode: must be in [0, {system.n_modes}), got {mode}")
-        return _stage2_family(system, weights, faces)[mode]
-    return _stage2_models(system, weights, faces, None)[0]
+        return family[mode]
+    # the all-modes model fixes stage 2's layout and serves CasADi's mapped fallback; the knots
+    # call the family natively, so it is built only if something evaluates it
+    return deferred_model(family[0], f"{system.name}_stage2c_f{faces}",
+                          lambda: _stage2_models(system, weights, faces, None)[0])
 
 
 @model_cache

@@ -215,6 +215,38 @@ def test_one_model_per_mode_gives_the_all_modes_iterates():
 
 
 @needs_compiler
+def test_the_all_modes_model_is_built_only_when_evaluated():
+    """Stage 2's all-modes model only fixes the layout while the knots call the per-mode family:
+    a native solve never builds it; built on demand, its functions are what an eager build of
+    the same model makes (the same serialisation: the same library), and a wrong layout is
+    refused."""
+    from chddp_opt.stage2 import _stage2_models
+
+    system = make_system("dubins_gears")
+    F = 8
+    allm = stage2_model(system, faces=F)
+    per = tuple(stage2_model(system, faces=F, mode=a) for a in range(system.n_modes))
+    modes = np.repeat([0, 1], 10)
+    reg = RegionSet(A=(np.array([[1.0, 0], [-1, 0], [0, 1], [0, -1]]),), b=(np.array([6.0, 1.0, 4.0, 3.0]),),
+                    coverage=1.0, seconds=0.0, inflation=0.0)
+    rows = reg.padded(np.zeros(20, int), F)
+    params = np.hstack([np.eye(system.n_modes)[modes], rows, rows, np.zeros((20, 1)), np.full((20, 1), 1e-2)])
+    terminal = np.concatenate([[3.0, 1.5, 0.0], [0.1, 0.1, 0.2], rows[0], [1e-2]])
+    ocp = OCP(allm, np.array([1.0, 1.0, 0.0]), params, terminal, system.lower[modes], system.upper[modes],
+              models=per, model_index=modes)
+    res = solve_ddp(ocp, np.tile([0.5, 0.0], (20, 1)), DDPOptions(max_iter=3))
+    assert res.iterations >= 1 and ocp.create_data().native
+    assert allm.library._sources is None and allm.terms_library._sources is None
+    eager = _stage2_models(system, ObjectiveWeights(), F, None)[0]
+    got = allm.library.sources + allm.terms_library.sources
+    want = eager.library.sources + eager.terms_library.sources
+    assert [f.serialize() for f in got] == [f.serialize() for f in want]
+    wrong = models.deferred_model(per[0], "wrong", lambda: stage2_model(system, faces=16, mode=0))
+    with pytest.raises(ValueError, match="layout"):
+        wrong.library.sources
+
+
+@needs_compiler
 def test_per_knot_models_fall_back_to_the_layout_model_on_casadi_maps(monkeypatch):
     system = make_system("box_pushing")
     T = 24
