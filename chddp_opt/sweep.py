@@ -608,10 +608,10 @@ def warm_worker(variants: Sequence[tuple[str, dict, float]], options=None) -> di
             try:
                 system = make_system(name, params, dt)
                 faces = options.stage2.face_buckets[0]
+                # stage 2's knots call the per-mode family (its all-modes model is built only
+                # for CasADi's fallback: nothing to warm)
                 models = [relaxed_model(system, options.stage1), fixed_mode_model(system, options.weights),
-                          stage2_model(system, options.weights, faces)]
-                if system.n_modes > 1:
-                    models.append(stage2_model(system, options.weights, faces, 0))  # the per-mode family
+                          stage2_model(system, options.weights, faces, 0)]
                 for model in models:  # models compile (or load) their libraries on first use: use them
                     model.native()
                     model.native_terms()

@@ -338,3 +338,21 @@ def test_cli_runs_a_sweep_into_csv(folder, capsys, tmp_path):
     assert out.read_text().splitlines()[0].startswith('"key","sweep","problem"')
     code, err = _cli([str(path), "--out", str(out), "--csv"], capsys)  # the re-run skips the job
     assert code == 0 and err == "" and _nan_safe(sw.read_table(out)) == _nan_safe(rows)
+
+
+def test_a_warm_worker_loads_what_the_jobs_call(monkeypatch):
+    """A worker's warm-up loads the models the jobs call natively (stage 1's, the fixed-mode one,
+    stage 2's per-mode family) and leaves stage 2's all-modes model, which only CasADi's fallback
+    evaluates, unbuilt."""
+    from chddp_opt import sweep
+    from chddp_opt.pipeline import SolveOptions
+    from chddp_opt.stage2 import stage2_model
+    from chddp_opt.systems import make_system
+
+    monkeypatch.setitem(sweep._WORKER, "warm", None)
+    record = sweep.warm_worker([("dubins_gears", {}, 0.1)])
+    assert record["errors"] == [] and record["variants"] == 1
+    system, options = make_system("dubins_gears", {}, 0.1), SolveOptions()
+    faces = options.stage2.face_buckets[0]
+    assert stage2_model(system, options.weights, faces, 0).library.compiled
+    assert stage2_model(system, options.weights, faces).library._sources is None
