@@ -302,17 +302,18 @@ def stage2_model(system: HybridSystem, weights: ObjectiveWeights = ObjectiveWeig
     mu. Terminal parameters: goal, tolerance, the last segment's region and mu. Term names:
     ``control``, ``goal`` (the original objective), ``regions`` (penalty), ``barrier``.
 
-    ``mode=None``: the dynamics of every mode weighted by the one-hot parameter; ``mode=a``: mode
+    ``mode=None``: the dynamics of every mode weighted by the one-hot parameter (built when
+    first evaluated: :func:`~chddp_opt.models.deferred_model`); ``mode=a``: mode
     a's dynamics alone (the one-hot is then ignored), one model of a family sharing one
     library; an OCP picks the model per knot (``OCP(models=..., model_index=modes)``), so that
     a knot evaluates only its own mode. Same layout and, under a knot's own one-hot, the same
     numbers. The region terms are calls per chunk of faces (``REGION_CHUNK``) with
     hand-written derivatives, skipped where the chunk is padding (see ``_chunk_functions``).
     """
+    if mode is not None and not 0 <= mode < system.n_modes:
+        raise ValueError(f"mode: must be in [0, {system.n_modes}), got {mode}")
     family = _stage2_family(system, weights, faces)
     if mode is not None:
-        if not 0 <= mode < system.n_modes:
-            raise ValueError(f"mode: must be in [0, {system.n_modes}), got {mode}")
         return family[mode]
     # the all-modes model fixes stage 2's layout and serves CasADi's mapped fallback; the knots
     # call the family natively, so it is built only if something evaluates it
