@@ -11,11 +11,12 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e ".[test]"
 	touch $@
 
-# numba compiles the DDP kernels once per state/control size (3-4 s each, 20-40 s in all): done
-# here, for every size the shipped systems use, so that neither `make demo` nor a first
-# `chddp solve` pays it; redone when the kernels' source changes (numba's cache would be stale)
+# numba compiles the DDP kernels once per state/control size (4-6 s each, 34 s in all on one
+# core): done here, one process per core, for every size the shipped systems use, so that
+# neither `make demo` nor a first `chddp solve` pays it; redone when the kernels' source
+# changes (numba's cache would be stale)
 $(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt/seeds.py chddp_opt/stage2.py
-	$(PY) -c "from chddp_opt import bench; print('numba kernels compiled (s per n x m):', bench.warm_up())"
+	$(PY) -c "from chddp_opt import bench; print('numba kernels compiled (s per n x m):', bench.warm_up(processes=0))"
 	touch $@
 
 install: $(VENV)/.installed $(VENV)/.warm

@@ -177,3 +177,23 @@ def test_pruning_study_finds_the_same_plan_and_the_ratio_that_makes_pruning_safe
     (row,) = out["rows"]
     assert row["same_plan"] and row["pruned"] >= 1 and row["candidates"] >= 3
     assert len(out["ratios"]) >= 3 and min(out["ratios"]) > 0.5
+
+
+def test_a_warm_up_in_processes_leaves_every_size_in_the_cache(tmp_path):
+    """``warm_up(processes=2)`` compiles the sizes in two child processes at once, which leave
+    them in numba's cache: the process's own pass then only loads them (cache hits, no misses)
+    for every backward-pass size and the seeds' and stage 2's kernels, and reports each size."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "numba"))
+    systems = ("unicycle", "box_pushing")  # sizes 3x2 and 7x6
+    code = ("import json; from chddp_opt import bench, ddp, seeds, stage2; "
+            f"got = bench.warm_up({systems!r}, processes=2); "
+            "k = [ddp._backward, seeds._maybe_tangent, stage2._segment_slack]; "
+            "print(json.dumps([sorted(got), [[len(f.stats.cache_hits), len(f.stats.cache_misses)] for f in k]]))")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
+    sizes, stats = json.loads(out.stdout.strip().splitlines()[-1])
+    assert sizes == ["3x2", "7x6"] and stats == [[2, 0], [1, 0], [1, 0]]
