@@ -360,7 +360,7 @@ _WARM_UP_SCRIPT = """
 import json, time
 t = time.perf_counter()
 from chddp_opt import bench
-sizes = bench.warm_up()
+sizes = bench.warm_up(processes=0)  # as make install runs it
 print(json.dumps(dict(warm_up_s=time.perf_counter() - t, sizes=sizes)))
 """
 
