@@ -350,10 +350,9 @@ p = load_problem(sys.argv[1])
 r = solve(p, SolveOptions(cache_dir=sys.argv[2]))
 t2 = time.perf_counter()
 print(json.dumps(dict(import_s=t1 - t0, solve_s=t2 - t1, success=r.success, cost=r.cost,
-                      timings=r.timings, compile_s=sum(builds), libraries=len(builds))), flush=True)
-import atexit, os
-atexit._run_exitfuncs()
-os._exit(0)  # as the chddp command ends (cli.run): no interpreter teardown
+                      timings=r.timings, compile_s=sum(builds), libraries=len(builds))))
+from chddp_opt.cli import exit_without_teardown
+exit_without_teardown(0)  # as the chddp command ends
 """
 
 _WARM_UP_SCRIPT = """

@@ -655,8 +655,6 @@ def run() -> None:
     ``chddp solve`` (every file is written and closed by then). The exit handlers still run
     (logging, multiprocessing and temporary folders register theirs there); the exit status is
     what ``sys.exit(main())`` gives."""
-    import atexit
-
     try:
         code = main()
     except SystemExit as e:  # argparse: --help, usage errors
@@ -664,13 +662,21 @@ def run() -> None:
     if code is not None and not isinstance(code, int):
         _err(str(code))
         code = 1
+    exit_without_teardown(code or 0)
+
+
+def exit_without_teardown(code: int) -> None:
+    """End the process as :func:`run` does: the streams flushed and the exit handlers run, then
+    ``os._exit`` (no interpreter teardown). For a process whose work is done and written."""
+    import atexit
+
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
         except (OSError, ValueError):  # a closed pipe or stream: nothing more can reach it
             pass
     atexit._run_exitfuncs()
-    os._exit(code or 0)
+    os._exit(code)
 
 
 if __name__ == "__main__":
