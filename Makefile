@@ -19,7 +19,11 @@ $(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt
 	$(PY) -c "from chddp_opt import bench; print('numba kernels compiled (s per n x m):', bench.warm_up(processes=0))"
 	touch $@
 
+# the package's bytecode, written here: a shell with PYTHONDONTWRITEBYTECODE set (as this
+# machine's is) would otherwise compile every module from source in every process, 0.14 s of
+# each `chddp solve`; stale files are skipped by Python, and this is a no-op when up to date
 install: $(VENV)/.installed $(VENV)/.warm
+	@$(PY) -m compileall -q chddp_opt
 
 demo: install  ## solve a shipped cluttered box-pushing problem and write its figures to out/demo
 	$(VENV)/bin/chddp solve problems/box_medium.yaml --out out/demo --plot --animate

@@ -119,7 +119,14 @@ def _time_limit(text: str) -> float:
     return v
 
 
-def _parser() -> argparse.ArgumentParser:
+#: the sub-commands whose parsers live here; the others' (compare, sweep, reproduce) are made by
+#: their modules, which import what their commands need (15 ms that a solve does not need)
+_OWN_COMMANDS = ("solve", "bench", "simulate")
+
+
+def _parser(command: str | None = None) -> argparse.ArgumentParser:
+    """The command line's parser: every sub-command, or only the core ones when ``command``
+    (the first argument) is one of them."""
     p = _Parser(prog="chddp", description="CHDDP: hybrid trajectory optimisation in clutter")
     sub = p.add_subparsers(dest="command", required=True, parser_class=_Parser)
     s = sub.add_parser("solve", help="solve a problem file")
@@ -150,6 +157,8 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("problems", nargs="*")
     b.set_defaults(func=_bench)
     _simulate_parser(sub)
+    if command in _OWN_COMMANDS:
+        return p
     from .compare import add_parser as _compare_parser
 
     _compare_parser(sub)
@@ -620,7 +629,8 @@ def _crash_log(exc: BaseException) -> Path | None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = _parser()
+    argv = sys.argv[1:] if argv is None else list(argv)
+    parser = _parser(argv[0] if argv else None)
     args, extra = parser.parse_known_args(argv)
     if extra:  # `bench pipeline --runs 1 A.yaml`: argparse leaves positionals after an option over
         if args.command == "bench" and not any(e.startswith("-") for e in extra):

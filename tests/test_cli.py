@@ -657,6 +657,18 @@ def test_drake_is_quieted_without_importing_it():
     assert "E-kept" in run.stderr and "W-dropped" not in run.stderr
 
 
+def test_a_solve_parses_without_the_batch_modules():
+    """The parser of `chddp solve` (and bench, simulate) is made without importing compare,
+    sweep and studies, whose parsers only those commands need; `chddp --help` lists them all."""
+    code = ("import sys; from chddp_opt import cli; cli._parser('solve').parse_args(['solve', 'x.yaml']); "
+            "print(sorted(m for m in ('chddp_opt.compare', 'chddp_opt.sweep', 'chddp_opt.studies') "
+            "if m in sys.modules)); cli._parser(None); print('chddp_opt.sweep' in sys.modules)")
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
+    assert run.stdout.split("\n")[:2] == ["[]", "True"]
+    helped = subprocess.run([sys.executable, "-m", "chddp_opt.cli", "--help"], capture_output=True, text=True)
+    assert helped.returncode == 0 and all(c in helped.stdout for c in ("compare", "sweep", "reproduce"))
+
+
 @pytest.mark.parametrize("argv, code", [(["--help"], 0), (["bogus"], 2), (["solve", "missing.yaml"], 2)])
 def test_the_command_exits_with_mains_status_and_runs_exit_handlers(argv, code):
     """``chddp`` (``cli.run``) skips the interpreter's teardown, not the exit handlers: the status
