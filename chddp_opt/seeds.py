@@ -126,34 +126,31 @@ def _ring_nodes(env: Environment, radius: float) -> tuple[np.ndarray, np.ndarray
 
 
 @nb.njit(**KERNEL)
-def _maybe_tangent(nodes, prv, nxt, ii, jj):
+def _maybe_tangent(nodes, prv, nxt, ii, jj, pq, sn):
     """The pairs i < j (in row-major order, into ii, jj; returns how many there are, which may
     exceed their length: then only that many were written) whose segment does not clearly
     separate a corner's ring neighbours: at corner k >= 2 the cross products of the direction
     with the vectors to prev and next have the same sign when the line is tangent there; a
     product below -1e-7 (normalised: the angle test's tolerance is 1e-9 rad, rounding 1e-15)
     rejects. Start and goal (0, 1) have no condition. No trigonometry: a prefilter for the exact
-    test of :func:`_bitangent_pairs`."""
+    test of :func:`_bitangent_pairs`. pq (V, 4), sn (V,): scratch for each corner's vectors to
+    prev and next and the product of their lengths, computed once per node (not per pair)."""
     V = nodes.shape[0]
+    for k in range(2, V):
+        xk, yk = nodes[k, 0], nodes[k, 1]
+        pq[k, 0], pq[k, 1] = prv[k - 2, 0] - xk, prv[k - 2, 1] - yk
+        pq[k, 2], pq[k, 3] = nxt[k - 2, 0] - xk, nxt[k - 2, 1] - yk
+        sn[k] = np.hypot(pq[k, 0], pq[k, 1]) * np.hypot(pq[k, 2], pq[k, 3])
     n = 0
     for i in range(V):
         xi, yi = nodes[i, 0], nodes[i, 1]
-        pxi = pyi = qxi = qyi = si = 0.0
-        if i >= 2:
-            pxi, pyi = prv[i - 2, 0] - xi, prv[i - 2, 1] - yi
-            qxi, qyi = nxt[i - 2, 0] - xi, nxt[i - 2, 1] - yi
-            si = np.hypot(pxi, pyi) * np.hypot(qxi, qyi)
         for j in range(i + 1, V):
             dx, dy = nodes[j, 0] - xi, nodes[j, 1] - yi
             d2 = dx * dx + dy * dy
-            if i >= 2 and (dx * pyi - dy * pxi) * (dx * qyi - dy * qxi) < -1e-7 * d2 * si:
+            if i >= 2 and (dx * pq[i, 1] - dy * pq[i, 0]) * (dx * pq[i, 3] - dy * pq[i, 2]) < -1e-7 * d2 * sn[i]:
                 continue
-            if j >= 2:
-                pxj, pyj = prv[j - 2, 0] - nodes[j, 0], prv[j - 2, 1] - nodes[j, 1]
-                qxj, qyj = nxt[j - 2, 0] - nodes[j, 0], nxt[j - 2, 1] - nodes[j, 1]
-                sj = np.hypot(pxj, pyj) * np.hypot(qxj, qyj)
-                if (dx * pyj - dy * pxj) * (dx * qyj - dy * qxj) < -1e-7 * d2 * sj:
-                    continue
+            if j >= 2 and (dx * pq[j, 1] - dy * pq[j, 0]) * (dx * pq[j, 3] - dy * pq[j, 2]) < -1e-7 * d2 * sn[j]:
+                continue
             if n < ii.shape[0]:
                 ii[n], jj[n] = i, j
             n += 1
@@ -183,9 +180,10 @@ def _bitangent_pairs(nodes: np.ndarray, prv: np.ndarray, nxt: np.ndarray) -> tup
     tol = 1e-9  # radians: collinear neighbours count as tangent
     prv, nxt = prv.reshape(-1, 2), nxt.reshape(-1, 2)
     cap = 8 * V + V * V // 100 + 64  # four per pair of obstacles and a margin; more runs it twice
+    pq, sn = np.empty((V, 4)), np.empty(V)
     while True:
         ii, jj = np.empty(cap, np.int64), np.empty(cap, np.int64)
-        n = _maybe_tangent(nodes, prv, nxt, ii, jj)
+        n = _maybe_tangent(nodes, prv, nxt, ii, jj, pq, sn)
         if n <= cap:
             break
         cap = n
@@ -200,7 +198,7 @@ def _bitangent_pairs(nodes: np.ndarray, prv: np.ndarray, nxt: np.ndarray) -> tup
 def warm_up() -> None:
     """Compile (or load from numba's cache) the seeds' kernel (``make install`` runs it)."""
     _maybe_tangent(np.zeros((3, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(3, np.int64),
-                   np.zeros(3, np.int64))
+                   np.zeros(3, np.int64), np.zeros((3, 4)), np.zeros(3))
 
 
 def visibility_graph(env: Environment, start_xy, goal_xy, inflation: float, bitangent: bool = True

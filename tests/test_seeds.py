@@ -181,9 +181,10 @@ def test_the_prefilter_drops_no_bitangent_pair(n):
     ri, rj = _all_pairs_angle_test(nodes, prv, nxt)
     assert np.array_equal(ii, ri) and np.array_equal(jj, rj)
     big_i, big_j = np.zeros(len(nodes) ** 2, np.int64), np.zeros(len(nodes) ** 2, np.int64)
-    total = _maybe_tangent(nodes, prv, nxt, big_i, big_j)
+    scratch = (np.empty((len(nodes), 4)), np.empty(len(nodes)))
+    total = _maybe_tangent(nodes, prv, nxt, big_i, big_j, *scratch)
     small_i, small_j = np.zeros(7, np.int64), np.zeros(7, np.int64)
-    assert _maybe_tangent(nodes, prv, nxt, small_i, small_j) == total >= len(ii) > 7
+    assert _maybe_tangent(nodes, prv, nxt, small_i, small_j, *scratch) == total >= len(ii) > 7
     assert np.array_equal(small_i, big_i[:7]) and np.array_equal(small_j, big_j[:7])
 
 
