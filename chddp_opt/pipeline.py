@@ -134,9 +134,7 @@ class SolveOptions:
         workers: threads for the independent stage runs (the horizon search, the stage-1
             portfolio, the stage-2 runs of its mode sequences, the other seeds (their plain
             stage-1 runs beside the portfolio, the rest beside the shortest seed's stage 2),
-            the merge search's next lengths speculatively, and the merge search from the
-            shortest seed's best plan beside the other seeds' runs, used when that plan is the
-            best;
+            the merge search's next lengths speculatively;
             :mod:`chddp_opt.threads`); None: ``$CHDDP_THREADS``, else
             min(2, CPU count) (batch runs set 1 in their worker processes); 1: one after the
             other. The result does not depend on it (each run is pure in its arguments and
@@ -911,21 +909,15 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     # seed's stage-2 runs are pruned against: the other seeds' stage 2 waits for it (a waiting
     # thread runs queued jobs meanwhile), their stage 1 does not
     picked0, _ = stage2_picks(ctx, entries0)
-    anchor, first_plans = threads.Later(), threads.Later()
-    ended = []  # when each seed's job ended (the early search below may outlast them)
+    anchor = threads.Later()
 
     def first_seed() -> tuple[list, dict]:
-        work, started, plans = {}, None, None
+        work, started = {}, None
         try:
-            try:
-                started = stage2_starts(ctx, T0, ref0, picked0)
-            finally:  # set on every path: the other seeds wait for it
-                anchor.set(None if started is None else _anchor(ctx, started, picked0))
-            plans = stage2_plans(ctx, seeds[0], T0, ref0, entries0, work, started=started)
-        finally:  # the early search waits for it
-            first_plans.set(plans)
-            ended.append(time.perf_counter())
-        return plans, work
+            started = stage2_starts(ctx, T0, ref0, picked0)
+        finally:  # set on every path: the other seeds wait for it
+            anchor.set(None if started is None else _anchor(ctx, started, picked0))
+        return stage2_plans(ctx, seeds[0], T0, ref0, entries0, work, started=started), work
 
     def other_seed(k: int, sp: SeedPath, known: dict | None) -> tuple[list, dict] | None:
         # known: its plain run ({} when not made yet; None: the time limit stopped it)
@@ -933,35 +925,17 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
             return None
         work = {}
         ref, entries = stage1_portfolio(ctx, sp, horizon(sp), starts=others, work=work, known=known)
-        plans = stage2_plans(ctx, sp, horizon(sp), ref, entries, work, anchor.get())
-        ended.append(time.perf_counter())
-        return plans, work
+        return stage2_plans(ctx, sp, horizon(sp), ref, entries, work, anchor.get()), work
 
-    def early_search() -> tuple | None:
-        # the mode-sequence search from the shortest seed's best plan, queued after the other
-        # seeds so that it runs on a thread they leave free: that plan is the best of all on
-        # every shipped problem the search runs on, and it is used only when it is (the search
-        # is pure in its plan; another best plan is searched from below, as on one thread)
-        ok0 = [c for c in first_plans.get() or [] if c.success]
-        if not ok0:
-            return None
-        base = min(ok0, key=lambda c: c.cost)
-        return base, merge_search(ctx, base)
-
-    # (not with a time limit: the search must start where the one-thread order would start it)
-    early = [early_search] if (ctx.options.threads > 1 and len(seeds) > 1 and options.modes_min_lengths
-                               and deadline is None) else []
-    outs = run_all(ctx, [first_seed] + [lambda k=k, sp=sp, kn=kn: other_seed(k, sp, kn)
-                                        for k, sp, kn in zip(range(2, len(seeds) + 1), seeds[1:], plains)] + early)
-    searched = outs.pop() if early else None
     candidates = []
-    for out in outs:
+    for out in run_all(ctx, [first_seed] + [lambda k=k, sp=sp, kn=kn: other_seed(k, sp, kn)
+                                            for k, sp, kn in zip(range(2, len(seeds) + 1), seeds[1:], plains)]):
         if out is None:
             break
         candidates += out[0]
         for key, v in out[1].items():
             busy[key] = busy.get(key, 0.0) + v
-    _add_wall(timings, busy, max(ended, default=time.perf_counter()) - t)
+    _add_wall(timings, busy, time.perf_counter() - t)
     if not any(c.success for c in candidates) and options.multi_start and not expired("the multi-start"):
         # multi-start on the shortest seed: stage 1 from each single mode (uniform p can average
         # opposite modes away, e.g. forward and reverse gears), then, if the horizon was chosen
@@ -985,8 +959,7 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
     # plans join the candidates, and the choice below weighs switches
     ok = [c for c in candidates if c.success]
     if ok and options.modes_min_lengths and not expired("the mode-sequence search"):
-        best = min(ok, key=lambda c: c.cost)
-        plans, record = searched[1] if searched is not None and searched[0] is best else merge_search(ctx, best)
+        plans, record = merge_search(ctx, min(ok, key=lambda c: c.cost))
         candidates += [replace(c, modes_record=record) for c in plans]
         timings["modes"] = record.seconds
     expired("the last stage run")  # a run that started in time may end after the limit

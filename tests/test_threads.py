@@ -261,32 +261,6 @@ def test_speculative_merge_search_gives_the_sequential_plans(tmp_path):
         np.testing.assert_array_equal(r.us, runs[0].us)
 
 
-def test_the_early_mode_sequence_search_gives_the_sequential_plans(tmp_path, monkeypatch):
-    """On threads the mode-sequence search starts from the shortest seed's best plan beside the
-    other seeds. box_medium's best plan is that one (its early search is used), box_easy's is
-    another seed's (the search runs again from it): the plans, the search's record and the
-    plan it starts from are one thread's, and only box_easy searches twice."""
-    import chddp_opt.pipeline as pl
-    from chddp_opt.problem import load_problem
-
-    searches = []
-    real = pl.merge_search
-    monkeypatch.setattr(pl, "merge_search", lambda ctx, cand: searches.append(cand.cost) or real(ctx, cand))
-    for name, count in (("box_medium", 1), ("box_easy", 2)):
-        problem = load_problem(Path(__file__).resolve().parents[1] / "problems" / f"{name}.yaml")
-        runs = []
-        for w in (1, 2):
-            searches.clear()
-            runs.append((pl.solve(problem, pl.SolveOptions(workers=w, cache_dir=str(tmp_path))), list(searches)))
-        (one, s1), (two, s2) = runs
-        assert len(s1) == 1 and len(s2) == count and s2[-1] == s1[0], name
-        assert [c.cost for c in two.candidates] == [c.cost for c in one.candidates], name
-        assert [(c.modes_record.iterations, c.modes_record.details) for c in two.candidates if c.modes_record] == \
-            [(c.modes_record.iterations, c.modes_record.details) for c in one.candidates if c.modes_record], name
-        np.testing.assert_array_equal(two.us, one.us)
-        np.testing.assert_array_equal(two.modes, one.modes)
-
-
 def test_a_first_solve_on_threads_with_an_empty_compile_cache_ends(tmp_path):
     """Every model is built and compiled during the solve, while the other thread waits on the
     calling thread: the path that hung before (a deadlock shows as the timeout)."""
