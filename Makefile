@@ -20,7 +20,7 @@ $(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt
 	touch $@
 
 # the package's bytecode, written here: a shell with PYTHONDONTWRITEBYTECODE set (as this
-# machine's is) would otherwise compile every module from source in every process, 0.14 s of
+# machine's is) would otherwise compile every module from source in every process, 0.09-0.14 s of
 # each `chddp solve`; stale files are skipped by Python, and this is a no-op when up to date
 install: $(VENV)/.installed $(VENV)/.warm
 	@$(PY) -m compileall -q chddp_opt
