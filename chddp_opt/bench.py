@@ -402,6 +402,38 @@ def cold_start(path: str | None = None, python: str | None = None, install: bool
     return out
 
 
+def command_time(path: str | None = None, runs: int = 7, python: str | None = None) -> dict:
+    """Wall seconds of the command ``chddp solve PATH --quiet`` (default: ``make demo``'s
+    problem) in fresh processes, with the caches as they are, after one untimed run that fills
+    them: what a user's second and later commands take, the interpreter's start and every
+    import included. Runs the ``chddp`` script beside ``python`` (default: this interpreter),
+    else ``python -m chddp_opt.cli``. Returns dict(problem, runs, min_s, median_s, seconds
+    [every run]); RuntimeError (one line) when a run does not solve the problem."""
+    import subprocess
+    import sys
+    import tempfile
+    from pathlib import Path
+
+    path = path or os.path.join(os.path.dirname(shipped_problems()[0]), "box_medium.yaml")
+    python = python or sys.executable
+    script = Path(python).with_name("chddp")
+    cmd = [str(script)] if script.is_file() else [python, "-m", "chddp_opt.cli"]
+    seconds = []
+    with tempfile.TemporaryDirectory() as out:
+        for k in range(runs + 1):
+            t = time.perf_counter()
+            proc = subprocess.run([*cmd, "solve", path, "--out", os.path.join(out, str(k)), "--quiet"],
+                                  capture_output=True, text=True)
+            wall = time.perf_counter() - t
+            if proc.returncode != 0:
+                why = (proc.stderr.strip().splitlines() or [f"exit {proc.returncode}"])[-1]
+                raise RuntimeError(f"chddp solve {path} ended with exit {proc.returncode}: {why}")
+            if k:
+                seconds.append(wall)
+    return dict(problem=path, runs=runs, min_s=min(seconds), median_s=statistics.median(seconds),
+                seconds=seconds)
+
+
 def obstacle_field(seed: int, n_obstacles: int, size: float = 20.0, side: float = 0.8, gap: float = 1.2,
                    system: str = "box_pushing", horizon: int | None = None):
     """A reproducible field of ``n_obstacles`` square obstacles (side ``side`` m, randomly rotated)

@@ -145,10 +145,10 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
     s.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     s.set_defaults(func=_solve)
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("which", choices=("speed", "pipeline", "quality", "scaling"))
+    b.add_argument("which", choices=("speed", "pipeline", "quality", "scaling", "command"))
     b.add_argument("--json", action="store_true")
     b.add_argument("--runs", type=_int_in((1, 1000)), default=None, metavar="N",
-                   help="repeats per problem or size (default: pipeline 5, scaling 1)")
+                   help="repeats per problem or size (default: pipeline 5, scaling 1, command 7)")
     b.add_argument("--obstacles", type=_sizes, default=(5, 10, 20, 30, 50), metavar="N,N,...",
                    help="scaling: obstacle counts of the 20 m field ('' for none)")
     b.add_argument("--horizons", type=_sizes, default=(100, 200, 400, 800, 1600), metavar="T,T,...",
@@ -571,6 +571,8 @@ def _bench(args) -> int:
         return EXIT_SOLVED
     if args.which == "scaling":
         return _bench_scaling(args, bench)
+    if args.which == "command":
+        return _bench_command(args, bench)
     rows = bench.pipeline(args.problems or None, runs=args.runs or 5)
     if args.json:
         _out(json.dumps(rows))
@@ -582,6 +584,28 @@ def _bench(args) -> int:
                  f"{r['stage1_s']:>7.2f} {r['stage2_s']:>7.2f} "
                  f"{r.get('one_thread_median_s', math.nan):>8.2f} {r.get('thread_speedup', math.nan):>7.2f}  "
                  f"{r['success'] and r.get('same_result', True)}")
+    return EXIT_SOLVED
+
+
+def _bench_command(args, bench) -> int:
+    """Wall time of `chddp solve PROBLEM` in fresh processes, caches warm (one problem)."""
+    if len(args.problems) > 1:
+        _err("chddp: bench command: one problem at most")
+        return EXIT_BAD_INPUT
+    path = args.problems[0] if args.problems else None
+    if path is not None and not os.path.isfile(path):
+        _err(_one_line(f"chddp: bench command: {path}: no such problem file"))
+        return EXIT_BAD_INPUT
+    try:
+        out = bench.command_time(path, runs=args.runs or 7)
+    except RuntimeError as e:
+        _err(_one_line(f"chddp: {e}"))
+        return EXIT_BAD_INPUT
+    if args.json:
+        _out(json.dumps(out))
+    else:
+        _out(f"chddp solve {out['problem']}: min {out['min_s']:.2f} s, median {out['median_s']:.2f} s "
+             f"of process over {out['runs']} runs (caches warm, after one untimed run)")
     return EXIT_SOLVED
 
 

@@ -657,6 +657,23 @@ def test_drake_is_quieted_without_importing_it():
     assert "E-kept" in run.stderr and "W-dropped" not in run.stderr
 
 
+def test_bench_command_times_the_solve_command(tmp_path, capsys):
+    """`chddp bench command`: the wall time of `chddp solve` in fresh processes (each run solved:
+    a failing one is an error), minimum <= median; a missing or failing problem, or two
+    problems, exit 2 in one line."""
+    parking = Path(__file__).resolve().parents[1] / "problems" / "dubins_parking.yaml"
+    assert main(["bench", "command", "--runs", "2", "--json", str(parking)]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["runs"] == 2 and len(out["seconds"]) == 2 and out["problem"] == str(parking)
+    assert 0 < out["min_s"] <= out["median_s"] <= max(out["seconds"])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("system: nope\n")
+    for argv, says in ((["nope.yaml"], "no such problem file"), ([str(bad)], "ended with exit 2"),
+                       ([str(parking), str(parking)], "one problem at most")):
+        rc, _, err = _cli(["bench", "command", "--runs", "1", *argv], capsys)
+        assert rc == 2 and says in _one_stderr_line(err), (argv, err)
+
+
 def test_a_solve_parses_without_the_batch_modules():
     """The parser of `chddp solve` (and bench, simulate) is made without importing compare,
     sweep and studies, whose parsers only those commands need; `chddp --help` lists them all."""
