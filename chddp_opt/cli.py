@@ -6,6 +6,7 @@
     chddp bench pipeline [--json] [--runs N] [PROBLEM.yaml ...]
     chddp bench quality [--json] [PROBLEM.yaml ...]
     chddp bench scaling [--json] [--runs N] [--obstacles N,...] [--horizons T,...]
+    chddp bench command [--json] [--runs N] [PROBLEM.yaml]
     chddp compare PROBLEM.yaml [...] [--methods M,...] [--seeds N] [--workers N] [--out DIR]
     chddp simulate RESULT.json [--problem P.yaml] [--disturbance NAME=VALUE ...] [--rollouts N]
                    [--seed S] [--baseline OTHER.json ...] [--barrier-mu MU ...] [--plot OUT.png] [--json]
