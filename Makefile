@@ -11,12 +11,13 @@ $(VENV)/.installed: pyproject.toml
 	$(PY) -m pip install -q -e ".[test]"
 	touch $@
 
-# numba compiles the DDP kernels once per state/control size (4-6 s each, 34 s in all on one
-# core): done here, one process per core, for every size the shipped systems use, so that
-# neither `make demo` nor a first `chddp solve` pays it; redone when the kernels' source
-# changes (numba's cache would be stale)
-$(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt/seeds.py chddp_opt/stage2.py
-	$(PY) -c "from chddp_opt import bench; print('numba kernels compiled (s per n x m):', bench.warm_up(processes=0))"
+# the numba kernels (DDP backward pass, rollouts, knot calls): compiled into one extension module
+# for every state/control size the shipped systems use (15 s), which `chddp solve` calls without
+# importing numba (0.25 s of each command), and into numba's own cache for the sizes and cases it
+# lacks (4-6 s a size, 20 s in all, one process per core); redone when the kernels' source
+# changes (see chddp_opt/kernels.py)
+$(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt/seeds.py chddp_opt/stage2.py chddp_opt/kernels.py
+	$(PY) -c "from chddp_opt import bench; print('kernels (numba s per n x m, extension module):', bench.install_kernels())"
 	touch $@
 
 # the package's bytecode, written here: a shell with PYTHONDONTWRITEBYTECODE set (as this

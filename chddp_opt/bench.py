@@ -187,8 +187,10 @@ print(json.dumps([[n, m, t] for (n, m), t in ddp.warm_up([tuple(s) for s in size
 
 def warm_up(systems=None, processes: int = 1) -> dict:
     """Compile the numba kernels of every DDP size the pipeline uses for ``systems`` (default:
-    all registered), ahead of the first solve (``make install`` runs it); seconds per size.
-    Later processes load them from numba's on-disk cache.
+    all registered) into numba's on-disk cache, ahead of the first solve that needs numba (the
+    fallback of the kernels' extension module, :mod:`chddp_opt.kernels`; ``make install`` runs
+    both); seconds per size. Switches this process to numba, and runs its children with
+    ``CHDDP_KERNELS=jit``.
 
     processes: compile the sizes in that many child processes at once (0: one per core, at most
     one per size); numba compiles one function at a time per process, so on 2 cores the six
@@ -199,10 +201,13 @@ def warm_up(systems=None, processes: int = 1) -> dict:
     import subprocess
     import sys
 
+    from . import kernels
     from .ddp import warm_up as warm
     from .seeds import warm_up as warm_seeds
     from .stage2 import warm_up as warm_stage2
 
+    kernels.use_jit()
+    env = dict(os.environ, CHDDP_KERNELS="jit")
     sizes = kernel_sizes(systems)
     processes = min(len(sizes), os.cpu_count() or 1) if processes == 0 else min(len(sizes), processes)
     child_s: dict = {}
@@ -210,7 +215,7 @@ def warm_up(systems=None, processes: int = 1) -> dict:
         by_cost = sorted(sizes, key=lambda s: -s[0] * s[1])  # the largest first, dealt round
         chunks = [by_cost[k::processes] for k in range(processes)]
         procs = [subprocess.Popen([sys.executable, "-c", _WARM_CHILD, json.dumps(c), "1" if k == 0 else "0"],
-                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+                                  stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, env=env)
                  for k, c in enumerate(chunks)]
         for proc in procs:
             out, _ = proc.communicate()
@@ -220,6 +225,45 @@ def warm_up(systems=None, processes: int = 1) -> dict:
     warm_stage2()
     here = warm(sizes)
     return {f"{n}x{m}": round(child_s.get((n, m), 0.0) + here[(n, m)], 3) for n, m in sizes}
+
+
+def load_kernels(systems=None) -> None:
+    """Have every kernel a solve of ``systems`` (default: all registered) calls ready in this
+    process: the kernels' extension module's, else numba's, compiled or loaded from its cache."""
+    from .ddp import warm_up as warm
+    from .seeds import warm_up as warm_seeds
+    from .stage2 import warm_up as warm_stage2
+
+    warm_seeds()
+    warm_stage2()
+    warm(kernel_sizes(systems))
+
+
+def install_kernels(systems=None) -> dict:
+    """What ``make install`` does for the kernels (:mod:`chddp_opt.kernels`): numba's on-disk
+    cache for every size of ``systems`` (:func:`warm_up`, the fallback), then this code's
+    extension module of them unless it is there and intact. A build that fails (no C compiler)
+    is one warning line: the kernels then run as numba compiles them. Returns numba's seconds
+    per size and ``aot``: the module's path and build seconds (0 when it was there), or the
+    error."""
+    import sys
+
+    from . import kernels
+    from .compiled import _intact
+
+    out = warm_up(systems, processes=0)
+    path = kernels.library_path()
+    if path.exists() and _intact(path):
+        return dict(out, aot=dict(path=str(path), seconds=0.0))
+    t = time.perf_counter()
+    try:
+        kernels.build(lambda: load_kernels(systems), path)
+    except Exception as e:  # noqa: BLE001 - the product works without it
+        why = (f"{type(e).__name__}: {e}".splitlines() or ["failed"])[0]
+        print(f"chddp: warning: kernels not compiled ahead of time ({why}); numba compiles them instead",
+              file=sys.stderr)
+        return dict(out, aot=dict(error=why))
+    return dict(out, aot=dict(path=str(path), seconds=round(time.perf_counter() - t, 1)))
 
 
 def hddp_speed(T: int = 200, repeats: int = 5) -> dict:
@@ -359,7 +403,7 @@ _WARM_UP_SCRIPT = """
 import json, time
 t = time.perf_counter()
 from chddp_opt import bench
-sizes = bench.warm_up(processes=0)  # as make install runs it
+sizes = bench.install_kernels()  # as make install runs it
 print(json.dumps(dict(warm_up_s=time.perf_counter() - t, sizes=sizes)))
 """
 

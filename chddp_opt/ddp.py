@@ -27,9 +27,9 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
-import numba as nb
 import numpy as np
 
+from .kernels import kernel, prepare
 from .models import KERNEL, OCP, OCPData, knot_diff, terminal_diff
 from .threads import lazy
 
@@ -41,7 +41,7 @@ _GAINS_LOCK = threading.Lock()  # see DDPResult._gains
 QP_OK, QP_NOT_PD, QP_MAX_ITER = 0, 1, 2  # return codes of the knot QP and the backward pass
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@kernel(cache=True, nogil=True, inline="always")
 def _cholesky(A, L, nf):
     """In-place lower Cholesky of A[:nf, :nf] into L; False if not positive definite."""
     for i in range(nf):
@@ -58,7 +58,7 @@ def _cholesky(A, L, nf):
     return True
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@kernel(cache=True, nogil=True, inline="always")
 def _chol_solve(L, b, nf):
     """Solve (L L^T) y = b for the first nf entries, in place on b."""
     for i in range(nf):
@@ -73,7 +73,7 @@ def _chol_solve(L, b, nf):
         b[i] = s / L[i, i]
 
 
-@nb.njit(cache=True, nogil=True, inline="always")
+@kernel(cache=True, nogil=True, inline="always")
 def _chol_solve_columns(L, B, nf, nc):
     """:func:`_chol_solve` on each of the columns B[:nf, :nc], in place, a row of all columns
     at a time: the columns' divisions are independent and overlap, where one column after
@@ -97,14 +97,15 @@ def _dims(n: int, m: int) -> tuple[tuple, tuple]:
     length is part of its numba type, so n and m are compile-time constants inside the backward
     pass (its 2-10 trip loops unroll and the small matrices stay in registers: the knot algebra
     runs about 3x faster than with run-time sizes, 0.18 against 0.57 us per knot on the
-    unicycle; with n alone constant 0.35). Each (n, m) is compiled once per machine (3-4 s) and
-    kept in numba's on-disk cache; :func:`warm_up` compiles a list ahead of time. The
+    unicycle; with n alone constant 0.35). Each (n, m) is compiled once per machine (3-4 s), into
+    the kernels' extension module and numba's on-disk cache (:mod:`chddp_opt.kernels`, for the
+    sizes :func:`warm_up` lists; any other size compiles on first use). The
     active-set QP, which runs only at knots with a bound or the simplex in play, gets the same
     sizes (its loops over the free set keep run-time lengths)."""
     return (0,) * n, (0,) * m
 
 
-@nb.njit(**KERNEL)
+@kernel(sizes=("nshape", "mshape"), **KERNEL)
 def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, W, state, idx, max_iter, nshape, mshape):
     """min 0.5 d'Hd + g'd  s.t. lo <= d <= hi, a'd = 0 (a: 0/1 simplex indicator).
 
@@ -254,7 +255,7 @@ def _qp_ws(H, g, lo, hi, a, Qux, d, K, free, L, HF, y, z, W, state, idx, max_ite
     return QP_OK
 
 
-@nb.njit(**KERNEL)
+@kernel(sizes=("nshape", "mshape"), **KERNEL)
 def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, no_eq, nshape, mshape) -> bool:
     """The knot QP's answer when it is the unconstrained Newton step (most knots): no equality,
     no bound active at d = 0 and the Newton point inside the bounds. Same arithmetic as _qp_ws
@@ -284,7 +285,7 @@ def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, no_eq, nshape, mshape)
     return True
 
 
-@nb.njit(cache=True, nogil=True)
+@kernel(sizes=("nshape", "mshape"), cache=True, nogil=True)
 def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, lower, upper, a,
               k, K, free, qp_iter, nshape, mshape):
     """Riccati sweep about (xs (T+1, n), ws (T, m)), fused with the derivatives.
@@ -442,11 +443,13 @@ def _qp(H, g, lo, hi, a, Qux, d, K, free, max_iter) -> int:
 
 
 def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
-    """Compile (or load from numba's on-disk cache) the backward-pass kernels for each state and
-    DDP control size (n, m) in ``sizes``, and the QP, rollout and derivative kernels, without
-    solving anything; returns seconds per size. Run once after installing (``make install``),
-    so that no first solve pays numba's compile (3-4 s per size and 5 s for the rest, more on a
-    loaded machine). Stage 1 solves with m = controls + modes, stage 2 with m = controls."""
+    """Have the backward-pass kernels ready for each state and DDP control size (n, m) in
+    ``sizes``, and the QP, rollout and derivative kernels (:func:`chddp_opt.kernels.prepare`:
+    nothing when the kernels' extension module has them, else numba compiles them or loads them
+    from its on-disk cache), without solving anything; returns seconds per size. ``make install``
+    runs it, so that no first solve pays numba's compile (3-4 s per size and 5 s for the rest,
+    more on a loaded machine). Stage 1 solves with m = controls + modes, stage 2 with m =
+    controls."""
     from .models import kernel_arrays, warm_up as warm_models
 
     warm_models()
@@ -458,10 +461,10 @@ def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
         D = np.zeros((T, n + n * n + n * m + 1 + n + m + n * n + m * n + m * m))
         DT = np.zeros(1 + n + n * n)
         lo, hi = np.full((T, m), -1.0), np.full((T, m), 1.0)
-        _backward(*kernel_arrays(), xs, ws, np.zeros((T, 0)), np.zeros(0),
-                  D, DT, False, 1.0, lo, hi, np.zeros(m), np.zeros((T, m)), np.zeros((T, m, n)),
-                  np.zeros((T, m), np.bool_), 5, *_dims(n, m))
-        _linear_rollout(D, np.zeros((T, m)), np.zeros((T, m, n)), *_dims(n, m), np.zeros((T + 1, n)))
+        prepare(_backward, *kernel_arrays(), xs, ws, np.zeros((T, 0)), np.zeros(0), D, DT, False, 1.0, lo, hi,
+                          np.zeros(m), np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_), 5,
+                          *_dims(n, m))
+        prepare(_linear_rollout, D, np.zeros((T, m)), np.zeros((T, m, n)), *_dims(n, m), np.zeros((T + 1, n)))
         out[(n, m)] = time.perf_counter() - t
     return out
 
@@ -687,7 +690,7 @@ def _steps(alphas: tuple[float, ...], limit: float) -> tuple[float, ...]:
     return out or (alphas[-1],)
 
 
-@nb.njit(cache=True, nogil=True)
+@kernel(sizes=("nshape", "mshape"), cache=True, nogil=True)
 def _linear_rollout(D, k, K, nshape, mshape, dx):
     """First-order change of the states per unit step: dx[0] = 0, dw_t = k_t + K_t dx_t,
     dx_{t+1} = f_x dx_t + f_w dw_t (D: knot derivatives, module layout of chddp_opt.models; the

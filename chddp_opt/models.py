@@ -37,38 +37,11 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import casadi as ca
-import numba as nb
 import numpy as np
-from llvmlite import ir
-from numba import types
-from numba.extending import intrinsic
 
 from .compiled import compile_functions, library_of
+from .kernels import intrinsic, kernel, prepare
 from .threads import SYMBOLIC_LOCK, on_caller
-
-
-def _load_numba_target() -> None:
-    """Load numba's CPU target now (its first cached kernel would) without the BLAS probe in it:
-    the probe imports scipy.linalg, 0.2 s of a warm ``chddp solve``, only to learn whether
-    ``np.dot`` could call BLAS, and no kernel here calls BLAS (their loops are explicit). Numba
-    code that calls ``np.dot`` later imports it then as usual; only numba's ``np.correlate`` and
-    ``np.convolve`` keep their plain loops in this process."""
-    import sys
-
-    probe = "scipy.linalg.cython_blas"
-    if "numba.np.arraymath" in sys.modules or probe in sys.modules:
-        return  # loaded already, or BLAS is there anyway
-    sys.modules[probe] = None  # importing it raises ImportError: numba records "no BLAS"
-    try:
-        from numba.core.registry import cpu_target
-
-        cpu_target.target_context.refresh()
-    finally:
-        if sys.modules.get(probe, 0) is None:
-            del sys.modules[probe]
-
-
-_load_numba_target()
 
 
 def model_cache(fn: Callable) -> Callable:
@@ -125,6 +98,9 @@ KERNEL = dict(cache=True, nogil=True, _nrt=False)
 def _ccall(typingctx, fp, arg, res, iw, w, mem):
     """Call the C function at address ``fp`` with CasADi's calling convention (all int64:
     addresses of the arg / res pointer arrays and of the iw / w work arrays; mem id)."""
+    from llvmlite import ir
+    from numba import types
+
     sig = types.int32(types.int64, types.int64, types.int64, types.int64, types.int64, types.int64)
 
     def codegen(context, builder, signature, args):
@@ -138,12 +114,12 @@ def _ccall(typingctx, fp, arg, res, iw, w, mem):
     return sig, codegen
 
 
-@nb.njit(**KERNEL)
+@kernel(**KERNEL)
 def _addr(a) -> np.int64:
     return np.int64(a.ctypes.data)
 
 
-@nb.njit(**KERNEL)
+@kernel(**KERNEL)
 def knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t) -> int:
     """D[t] = diff(xs[t], ws[t], params[t]) through knot t's compiled library.
 
@@ -159,7 +135,7 @@ def knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t) -> int:
     return _ccall(ctx[c, 0], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[c, 1])
 
 
-@nb.njit(**KERNEL)
+@kernel(**KERNEL)
 def terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT) -> int:
     """DT = terminal_diff(xs[-1], rT) through the first model's library (the terminal cost does
     not depend on which model a knot uses)."""
@@ -170,7 +146,7 @@ def terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT) -> int:
     return _ccall(ctx[0, 4], _addr(argv), _addr(resv), _addr(iw), _addr(w), ctx[0, 5])
 
 
-@nb.njit(**KERNEL)
+@kernel(**KERNEL)
 def native_rollout(ctx, index, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower, upper, params, rT,
                    xs, ws, lbuf, DT) -> float:
     """Closed-loop rollout through the compiled step and terminal functions (ctx, index: see
@@ -221,7 +197,7 @@ def native_rollout(ctx, index, iw, w, argv, resv, x0, xb, wb, k, K, alpha, lower
     return total
 
 
-@nb.njit(**KERNEL)
+@kernel(**KERNEL)
 def native_derivatives(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT) -> None:
     """All knot derivatives D (T, S) and the terminal ones DT about (xs (T+1, n), ws (T, m))."""
     for t in range(ws.shape[0]):
@@ -229,7 +205,7 @@ def native_derivatives(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT)
     terminal_diff(ctx, iw, w, argv, resv, xs, rT, DT)
 
 
-@nb.njit(cache=True, nogil=True)
+@kernel(cache=True, nogil=True)
 def native_terms(fp, mem, iw, w, argv, resv, xs, ws, params, out):
     """out[t] = terms(xs[t], ws[t], params[t]) through the compiled library (fp: address, mem:
     its memory id); returns out (T, n_terms)."""
@@ -250,22 +226,20 @@ def kernel_arrays() -> tuple:
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the knot-call kernels: their types do not depend on
-    the model, so one call serves every model."""
+    """Have the knot-call kernels ready (:func:`chddp_opt.kernels.prepare`): their types do
+    not depend on the model, so one signature serves every model."""
     n, m = 1, 1
     ctx, index, iw, w, argv, resv = kernel_arrays()
     xs, ws, params = np.zeros((1, n)), np.zeros((0, m)), np.zeros((0, 0))
     # compiled for the argument types only (never run: there is no function at address 0)
-    for f, args in ((native_rollout, (ctx, index, iw, w, argv, resv, np.zeros(n), xs, ws, np.zeros((0, m)),
-                                      np.zeros((0, m, n)), np.zeros(1), ws.copy(), ws.copy(), params,
-                                      np.zeros(0), xs.copy(), ws.copy(), np.zeros(1), np.zeros(3))),
-                    (native_derivatives, (ctx, index, iw, w, argv, resv, xs, ws, params, np.zeros(0),
-                                          np.zeros((0, 3)), np.zeros(3))),
-                    (knot_diff, (ctx, index, iw, w, argv, resv, xs, ws, params, np.zeros((0, 3)), 0))):
-        f.compile(tuple(nb.typeof(a) for a in args))
-    terminal_diff.compile(tuple(nb.typeof(a) for a in (ctx, iw, w, argv, resv, xs, np.zeros(0), np.zeros(3))))
-    native_terms.compile(tuple(nb.typeof(a) for a in (np.int64(0), np.int64(0), iw, w, argv, resv, xs, ws, params,
-                                                       np.zeros((0, 1)))))
+    prepare(native_rollout, ctx, index, iw, w, argv, resv, np.zeros(n), xs, ws, np.zeros((0, m)),
+                           np.zeros((0, m, n)), np.zeros(1), ws.copy(), ws.copy(), params, np.zeros(0), xs.copy(),
+                           ws.copy(), np.zeros(1), np.zeros(3))
+    prepare(native_derivatives, ctx, index, iw, w, argv, resv, xs, ws, params, np.zeros(0), np.zeros((0, 3)),
+                               np.zeros(3))
+    prepare(knot_diff, ctx, index, iw, w, argv, resv, xs, ws, params, np.zeros((0, 3)), 0)
+    prepare(terminal_diff, ctx, iw, w, argv, resv, xs, np.zeros(0), np.zeros(3))
+    prepare(native_terms, 0, 0, iw, w, argv, resv, xs, ws, params, np.zeros((0, 1)))
 
 
 @dataclass(frozen=True)

@@ -17,12 +17,12 @@ import itertools
 import math
 from dataclasses import dataclass
 
-import numba as nb
 import numpy as np
 import shapely
 from shapely import Polygon
 
 from .environment import Environment, buffer_outer
+from .kernels import kernel, prepare
 from .models import KERNEL
 from .paths import polyline_length
 
@@ -125,7 +125,7 @@ def _ring_nodes(env: Environment, radius: float) -> tuple[np.ndarray, np.ndarray
     return np.vstack(xy), np.vstack(prv), np.vstack(nxt), np.concatenate(ring_id)
 
 
-@nb.njit(**KERNEL)
+@kernel(**KERNEL)
 def _maybe_tangent(nodes, prv, nxt, ii, jj, pq, sn):
     """The pairs i < j (in row-major order, into ii, jj; returns how many there are, which may
     exceed their length: then only that many were written) whose segment does not clearly
@@ -196,9 +196,9 @@ def _bitangent_pairs(nodes: np.ndarray, prv: np.ndarray, nxt: np.ndarray) -> tup
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) the seeds' kernel (``make install`` runs it)."""
-    _maybe_tangent(np.zeros((3, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(3, np.int64),
-                   np.zeros(3, np.int64), np.zeros((3, 4)), np.zeros(3))
+    """Have the seeds' kernel ready (``make install`` runs it; see :mod:`chddp_opt.kernels`)."""
+    prepare(_maybe_tangent, np.zeros((3, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(3, np.int64),
+                           np.zeros(3, np.int64), np.zeros((3, 4)), np.zeros(3))
 
 
 def visibility_graph(env: Environment, start_xy, goal_xy, inflation: float, bitangent: bool = True

@@ -29,11 +29,11 @@ import time
 from dataclasses import dataclass, field, replace
 
 import casadi as ca
-import numba as nb
 import numpy as np
 
 from .ddp import DDPOptions, DDPResult, solve_ddp
 from .environment import CollisionReport, Environment, check_trajectory, place_footprint
+from .kernels import kernel, prepare
 from .models import OCP, CallTerm, KnotModel, build_model, build_models, deferred_model, model_cache
 from .objective import ObjectiveWeights, control_cost, goal_cost, one_hot
 from .regions import (RegionSet, RegionTest, obstacle_pieces, patch_regions, segment_regions,
@@ -119,7 +119,7 @@ class Stage2Options:
         return self.clearance_fraction * system.circumradius if self.clearance is None else float(self.clearance)
 
 
-@nb.njit(cache=True, nogil=True)
+@kernel(cache=True, nogil=True)
 def _segment_slack(A, b, verts, out):
     """out[t] = min over the footprint vertices v of knots t and t+1 and the faces of segment
     t's region of b - A v (A (T, F, 2), b (T, F), verts (T+1, k, 2), C-contiguous); NaN where any
@@ -140,8 +140,8 @@ def _segment_slack(A, b, verts, out):
 
 
 def warm_up() -> None:
-    """Compile (or load from numba's cache) stage 2's kernel (``make install`` runs it)."""
-    _segment_slack(np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((2, 1, 2)), np.zeros(1))
+    """Have stage 2's kernel ready (``make install`` runs it; see :mod:`chddp_opt.kernels`)."""
+    prepare(_segment_slack, np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((2, 1, 2)), np.zeros(1))
 
 
 #: region faces per call of the compiled region terms: a call whose faces are all padding is

@@ -580,7 +580,7 @@ def system_variants(jobs: Iterable[Job]) -> list[tuple[str, dict, float]]:
 
 def warm_worker(variants: Sequence[tuple[str, dict, float]], options=None) -> dict:
     """Load (compiling once, to the disk cache, if no process has yet) what every job of these
-    system variants needs first: the numba DDP kernels of their sizes, and per variant the stage-1
+    system variants needs first: the DDP kernels of their sizes, and per variant the stage-1
     model, the fixed-mode model and the stage-2 models of the smallest face bucket. Larger face
     buckets load on first use and then stay in this process too. Returns a record: seconds and
     libraries loaded. Idempotent per process (a second call does nothing)."""
@@ -589,7 +589,7 @@ def warm_worker(variants: Sequence[tuple[str, dict, float]], options=None) -> di
     if not variants:  # nothing compiled is needed (KDRRT jobs only)
         return dict(seconds=0.0, libraries=0, variants=0, errors=[])
     t0, libs0 = time.perf_counter(), _loaded_libraries()
-    from .bench import warm_up
+    from .bench import load_kernels
     from .objective import fixed_mode_model
     from .pipeline import SolveOptions
     from .stage1 import relaxed_model
@@ -601,7 +601,7 @@ def warm_worker(variants: Sequence[tuple[str, dict, float]], options=None) -> di
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         try:
-            warm_up(sorted({name for name, _, _ in variants}))
+            load_kernels(sorted({name for name, _, _ in variants}))
         except Exception as e:  # a warm-up failure only costs time later; the job reports errors
             errors.append(f"numba: {type(e).__name__}: {e}")
         for name, params, dt in variants:

@@ -14,6 +14,7 @@ RANK = {
     "threads": 0, "costs": 0, "paths": 0, "environment": 0, "files": 0,
     "compiled": 1,  # compiles on the thread that runs a pool of solves (threads.on_caller)
     "systems": 1,
+    "kernels": 1.5,  # numba kernels, loaded from their extension module (its checksum: compiled)
     "models": 2,
     "ddp": 3, "objective": 3, "problem": 3,
     "evaluation": 4, "regions": 4, "seeds": 4,

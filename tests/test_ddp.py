@@ -402,10 +402,11 @@ def test_gains_are_made_on_first_access_about_the_returned_trajectory():
 
 
 def test_warm_up_compiles_exactly_what_a_solve_uses():
-    """After warm_up((n, m)) a solve of that size adds no numba signature (so a warm-up at install
-    time leaves nothing for the first solve to compile)."""
-    from chddp_opt import ddp, models
+    """On numba (the kernels' fallback), after warm_up((n, m)) a solve of that size adds no numba
+    signature (so a warm-up at install time leaves nothing for the first solve to compile)."""
+    from chddp_opt import ddp, kernels, models
 
+    kernels.use_jit()  # the module names are numba's dispatchers from here on
     ddp.warm_up(((3, 2),))
     kernels = (ddp._backward, ddp._interior_newton, ddp._qp_ws, ddp._linear_rollout, models.native_rollout,
                models.knot_diff, models.terminal_diff, models.native_terms)

@@ -330,9 +330,9 @@ def test_native_cost_terms_match_the_virtual_machine():
 
 
 def test_kernels_load_without_importing_scipy_linalg_and_numba_blas_still_works():
-    """models loads numba's target without its BLAS probe (scipy.linalg, 0.2 s per process):
-    a solve's kernels run without scipy.linalg, and numba code using np.dot afterwards gets
-    BLAS as usual (its product equals numpy's)."""
+    """The kernels load numba's target without its BLAS probe (scipy.linalg, 0.2 s per process):
+    a solve's kernels run on numba (``CHDDP_KERNELS=jit``) without scipy.linalg, and numba code
+    using np.dot afterwards gets BLAS as usual (its product equals numpy's)."""
     import subprocess
     import sys
 
@@ -346,11 +346,14 @@ def test_kernels_load_without_importing_scipy_linalg_and_numba_blas_still_works(
         "ocp = fixed_mode_ocp(s, np.zeros(3), np.array([1.0, 0.5, 0.0]), np.full(3, 0.1), np.zeros(30, int))\n"
         "r = ddp.solve_ddp(ocp, np.zeros((30, s.m)))\n"
         "assert r.status.ok, r.status\n"
+        "from chddp_opt import kernels\n"
+        "assert kernels.mode() == 'jit' and 'numba' in sys.modules\n"
         "assert 'scipy.linalg' not in sys.modules, 'scipy.linalg imported'\n"
         "import numba\n"
         "f = numba.njit(lambda a, b: np.dot(a, b))\n"
         "a = np.arange(12.0).reshape(3, 4)\n"
         "assert np.array_equal(f(a, a.T), a @ a.T)\n"
         "print('ok')\n")
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env={**os.environ, "CHDDP_KERNELS": "jit"})
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
