@@ -385,8 +385,7 @@ def check_trajectory(env: Environment, footprint: np.ndarray | None, poses: np.n
             near = np.flatnonzero(_near_obstacles(env, vv))  # a hull's box is its points' box
             swept = shapely.linestrings(vv[near]) if footprint is None else point_set_hulls(vv[near])
             bad_sub[near[tree.query(swept, predicate="intersects")[0]]] = True
-        bad_steps = np.unique(step_of[bad_sub])
-        sweep_bad[bad_steps + 1] = True
+        sweep_bad[step_of[bad_sub] + 1] = True
 
     bad = pose_bad | sweep_bad
     if not clearance:

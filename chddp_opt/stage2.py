@@ -417,7 +417,7 @@ class Stage2Result:
 
 def face_count(regions: RegionSet, seg: np.ndarray, buckets: tuple) -> int:
     """The smallest face bucket (compiled model size) that holds the regions regions[seg]."""
-    used = max(len(regions.b[i]) for i in np.unique(seg))
+    used = max(len(regions.b[i]) for i in set(seg.tolist()))
     return next((f for f in buckets if f >= used), buckets[-1])
 
 
