@@ -30,6 +30,7 @@ import hashlib
 import importlib.machinery
 import importlib.util
 import json
+import operator
 import os
 import sys
 import tempfile
@@ -69,6 +70,9 @@ class Kernel:
         self.options = options
         names = py_func.__code__.co_varnames[:py_func.__code__.co_argcount]
         self.sizes = tuple(names.index(s) for s in sizes)
+        # the size key of a call: the size arguments themselves (tuples of zeros), read in C
+        self._key = operator.itemgetter(*self.sizes) if len(self.sizes) > 1 else (
+            (lambda a, i=self.sizes[0]: (a[i],)) if self.sizes else (lambda a: ()))
         self.__name__, self.__qualname__ = py_func.__name__, py_func.__qualname__
         self.__module__, self.__doc__ = py_func.__module__, py_func.__doc__
         self.dispatcher = None  # numba's, once the process uses numba
@@ -81,13 +85,13 @@ class Kernel:
     def __call__(self, *args):
         f = self._fixed
         if f is None:
-            f = self._select(args)
+            f = self._aot.get(self._key(args)) or self._select(args)
         return f(*args)
 
     def _select(self, args) -> Callable:
         _resolve()
         if self._fixed is None:
-            f = self._aot.get(_size_key(self, args))
+            f = self._aot.get(self._key(args))
             if f is not None:
                 return f
             use_jit()
@@ -98,7 +102,7 @@ class Kernel:
             _recorded.append((self, args))
             return
         _resolve()
-        if self.dispatcher is None and _size_key(self, args) in self._aot:
+        if self.dispatcher is None and self._key(args) in self._aot:
             return
         use_jit()
         import numba
@@ -246,7 +250,7 @@ def _attach(k) -> None:
     for attr in dir(mod):
         if attr == prefix or attr.startswith(prefix + "__"):
             f = getattr(mod, attr)
-            key = tuple(int(v) for v in attr[len(prefix):].split("__")[1:])
+            key = tuple((0,) * int(v) for v in attr[len(prefix):].split("__")[1:])
             k._aot[key] = _checked(f, attr, kinds[attr]) if CHECK else f
     if not k.sizes and () in k._aot:
         k._fixed = k._aot[()]

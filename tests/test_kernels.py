@@ -150,6 +150,26 @@ def test_the_module_name_follows_the_kernels_source(tmp_path):
     assert name(copy) != here
 
 
+def test_an_install_without_a_working_compiler_warns_once_and_leaves_numba(tmp_path):
+    """``make install``'s step with a C compiler that does not exist: one warning line, no module
+    (nothing half-written in the cache), and the kernels run on numba."""
+    cache = tmp_path / "cache"
+    cache.mkdir()
+    (cache / compiled.cache_dir().name).symlink_to(compiled.cache_dir(), target_is_directory=True)
+    code = ("import json\n"
+            "from chddp_opt import bench, kernels\n"
+            "out = bench.install_kernels(['unicycle'])\n"
+            "print(json.dumps(dict(aot=out['aot'], mode=kernels.mode())))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=600, cwd=str(ROOT),
+                         env={**os.environ, "CHDDP_CACHE": str(cache), "CC": str(tmp_path / "no-such-cc")})
+    assert out.returncode == 0, out.stderr[-3000:]
+    row = json.loads(out.stdout.strip().splitlines()[-1])
+    assert row["mode"] == "jit" and "error" in row["aot"]
+    warning = [line for line in out.stderr.splitlines() if "kernels not compiled ahead of time" in line]
+    assert len(warning) == 1 and warning[0].startswith("chddp: warning: "), out.stderr[-2000:]
+    assert not list((cache / "kernels").glob("*")), list((cache / "kernels").glob("*"))
+
+
 def test_prepare_refuses_what_is_not_a_kernel():
     with pytest.raises(TypeError, match="is not a kernel"):
         kernels.prepare(len, [])
