@@ -462,8 +462,7 @@ def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
         DT = np.zeros(1 + n + n * n)
         lo, hi = np.full((T, m), -1.0), np.full((T, m), 1.0)
         prepare(_backward, *kernel_arrays(), xs, ws, np.zeros((T, 0)), np.zeros(0), D, DT, False, 1.0, lo, hi,
-                          np.zeros(m), np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_), 5,
-                          *_dims(n, m))
+                np.zeros(m), np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_), 5, *_dims(n, m))
         prepare(_linear_rollout, D, np.zeros((T, m)), np.zeros((T, m, n)), *_dims(n, m), np.zeros((T + 1, n)))
         out[(n, m)] = time.perf_counter() - t
     return out

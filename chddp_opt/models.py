@@ -233,10 +233,10 @@ def warm_up() -> None:
     xs, ws, params = np.zeros((1, n)), np.zeros((0, m)), np.zeros((0, 0))
     # compiled for the argument types only (never run: there is no function at address 0)
     prepare(native_rollout, ctx, index, iw, w, argv, resv, np.zeros(n), xs, ws, np.zeros((0, m)),
-                           np.zeros((0, m, n)), np.zeros(1), ws.copy(), ws.copy(), params, np.zeros(0), xs.copy(),
-                           ws.copy(), np.zeros(1), np.zeros(3))
+            np.zeros((0, m, n)), np.zeros(1), ws.copy(), ws.copy(), params, np.zeros(0), xs.copy(), ws.copy(),
+            np.zeros(1), np.zeros(3))
     prepare(native_derivatives, ctx, index, iw, w, argv, resv, xs, ws, params, np.zeros(0), np.zeros((0, 3)),
-                               np.zeros(3))
+            np.zeros(3))
     prepare(knot_diff, ctx, index, iw, w, argv, resv, xs, ws, params, np.zeros((0, 3)), 0)
     prepare(terminal_diff, ctx, iw, w, argv, resv, xs, np.zeros(0), np.zeros(3))
     prepare(native_terms, 0, 0, iw, w, argv, resv, xs, ws, params, np.zeros((0, 1)))

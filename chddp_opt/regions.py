@@ -161,7 +161,7 @@ class RegionSet:
         rows = np.zeros((len(regions), 3 * faces))  # one row per region used, then one per index
         rows[:, 2 * faces:] = 1.0
         counts = np.array([len(self.b[i]) for i in regions], int)
-        for c in sorted(set(counts.tolist())):  # the regions with c faces together (stage 2: one per segment)
+        for c in sorted(set(counts.tolist())):  # regions with c faces together (stage 2: one per segment)
             at = np.flatnonzero(counts == c)
             if c <= faces:
                 rows[at, :2 * c] = np.array([self.A[i] for i in regions[at]]).reshape(len(at), 2 * c)

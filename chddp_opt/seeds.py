@@ -198,7 +198,7 @@ def _bitangent_pairs(nodes: np.ndarray, prv: np.ndarray, nxt: np.ndarray) -> tup
 def warm_up() -> None:
     """Have the seeds' kernel ready (``make install`` runs it; see :mod:`chddp_opt.kernels`)."""
     prepare(_maybe_tangent, np.zeros((3, 2)), np.zeros((1, 2)), np.zeros((1, 2)), np.zeros(3, np.int64),
-                           np.zeros(3, np.int64), np.zeros((3, 4)), np.zeros(3))
+            np.zeros(3, np.int64), np.zeros((3, 4)), np.zeros(3))
 
 
 def visibility_graph(env: Environment, start_xy, goal_xy, inflation: float, bitangent: bool = True

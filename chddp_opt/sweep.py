@@ -603,7 +603,7 @@ def warm_worker(variants: Sequence[tuple[str, dict, float]], options=None) -> di
         try:
             load_kernels(sorted({name for name, _, _ in variants}))
         except Exception as e:  # a warm-up failure only costs time later; the job reports errors
-            errors.append(f"numba: {type(e).__name__}: {e}")
+            errors.append(f"kernels: {type(e).__name__}: {e}")
         for name, params, dt in variants:
             try:
                 system = make_system(name, params, dt)
