@@ -202,9 +202,6 @@ def warm_up(systems=None, processes: int = 1) -> dict:
     import sys
 
     from . import kernels
-    from .ddp import warm_up as warm
-    from .seeds import warm_up as warm_seeds
-    from .stage2 import warm_up as warm_stage2
 
     kernels.use_jit()
     env = dict(os.environ, CHDDP_KERNELS="jit")
@@ -221,22 +218,21 @@ def warm_up(systems=None, processes: int = 1) -> dict:
             out, _ = proc.communicate()
             if proc.returncode == 0 and out.strip():
                 child_s.update({(n, m): t for n, m, t in json.loads(out.strip().splitlines()[-1])})
-    warm_seeds()
-    warm_stage2()
-    here = warm(sizes)
+    here = load_kernels(systems)
     return {f"{n}x{m}": round(child_s.get((n, m), 0.0) + here[(n, m)], 3) for n, m in sizes}
 
 
-def load_kernels(systems=None) -> None:
+def load_kernels(systems=None) -> dict[tuple[int, int], float]:
     """Have every kernel a solve of ``systems`` (default: all registered) calls ready in this
-    process: the kernels' extension module's, else numba's, compiled or loaded from its cache."""
+    process: the kernels' extension module's, else numba's, compiled or loaded from its cache;
+    seconds per DDP size (:func:`chddp_opt.ddp.warm_up`)."""
     from .ddp import warm_up as warm
     from .seeds import warm_up as warm_seeds
     from .stage2 import warm_up as warm_stage2
 
     warm_seeds()
     warm_stage2()
-    warm(kernel_sizes(systems))
+    return warm(kernel_sizes(systems))
 
 
 def install_kernels(systems=None) -> dict:

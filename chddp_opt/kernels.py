@@ -54,10 +54,6 @@ _state: dict = {"mode": None, "module": None, "kinds": {}}
 _recorded: list | None = None  # (kernel, args) while build() collects its exports
 
 
-def _size_key(kern: "Kernel", args) -> tuple:
-    return tuple(len(args[i]) for i in kern.sizes)
-
-
 class Kernel:
     """A numba kernel: called like the function, through the extension module or numba.
 
@@ -351,7 +347,7 @@ def build(prepare_all: Callable[[], None], path: Path | None = None) -> Path:
             _recorded = None
     exports: dict[str, tuple[Kernel, tuple]] = {}
     for k, args in recorded:
-        exports.setdefault(_export_name(k, _size_key(k, args)), (k, args))
+        exports.setdefault(_export_name(k, tuple(len(v) for v in k._key(args))), (k, args))
     options = {k.py_func: k.options for k, _ in exports.values()}
     plain = pycc_compiler.compile_extra
 
