@@ -6,8 +6,9 @@ controls, and adds the mode-sparsity cost ``C_ST sum_a g(p_a)`` (the continuous 
 :func:`chddp_opt.costs.sparsity_tent`). Schedule: DDP is solved with ``C_ST = c_st_init``, then
 ``C_ST`` is multiplied by ``c_st_factor`` and DDP warm-started again, until every ``p_t`` is within
 ``one_hot_tol`` of a vertex of the simplex (or ``max_outer`` solves). The mode sequence is then
-``argmax_a p_t``. A run whose last ``stall_rounds`` inner solves all ended at their iteration limit
-ends its schedule there (it crawls: more rounds rarely change its sequence, see Stage1Options).
+``argmax_a p_t``. A run whose last ``stall_rounds`` inner solves all ended at their iteration limit,
+or whose last one ended there still regularised by ``crawl_mu`` or more, ends its schedule there
+(it crawls: more rounds rarely change its sequence, see Stage1Options).
 The stage reports a :class:`~chddp_opt.result.StageRecord`: ``not_one_hot`` when
 the schedule ended with mixed modes, else the last inner DDP's status; how every inner solve
 ended is counted in its details.
@@ -53,6 +54,15 @@ class Stage1Options:
             it after 3 such rounds left 42 plans as they were and made 3 cheaper, for 0.44-1.0x
             the stage-1 iterations (box_hard 0.48x); its rounded sequence still joins the
             portfolio.
+        crawl_mu: end the schedule after a round that ended at its iteration limit with the
+            DDP regularisation mu at or above this over its last 10 iterations (0: never).
+            Such a run sits at the edge of convexity (the exact Hessian far from the minimum
+            is indefinite, so every step needs a large mu) and moves a little per iteration;
+            its later rounds do the same. On the 9 shipped and 72 seeded random problems
+            (two sets of 36) the plans were the same, bit for bit, with 1e3 (the runs that
+            crawl there sit at 3e3-5e4) for 0.83x the one-thread time on box_medium and
+            box_hard; at 1e2 one random Dubins plan changed (its winning run ends its first
+            round at mu 281, then converges). Its rounded sequence still joins the portfolio.
         ddp: options of each inner DDP solve.
     """
 
@@ -68,6 +78,7 @@ class Stage1Options:
     switch_weight: float = 0.0
     switch_delta: float = 0.05
     stall_rounds: int = 3
+    crawl_mu: float = 1e3
     ddp: DDPOptions = field(default_factory=lambda: DDPOptions(max_iter=60, tol_cost=1e-6))
 
     def __post_init__(self):
@@ -75,6 +86,8 @@ class Stage1Options:
             raise ValueError("stage 1: need c_st_init > 0, c_st_factor > 1 and max_outer >= 1")
         if not (isinstance(self.stall_rounds, int) and self.stall_rounds >= 0):
             raise ValueError(f"stall_rounds: must be an integer >= 0, got {self.stall_rounds!r}")
+        if not self.crawl_mu >= 0:
+            raise ValueError(f"crawl_mu: must be >= 0 (0: off), got {self.crawl_mu}")
         if not 0 < self.one_hot_tol < 0.5:
             raise ValueError(f"one_hot_tol: must be in (0, 0.5), got {self.one_hot_tol}")
 
@@ -218,6 +231,7 @@ class Stage1Run:
         self.rT = np.concatenate([goal, tol]).astype(float)
         self.c_st = options.c_st_init
         self.iterations, self.outer, self.stalled = 0, 0, 0
+        self.crawled = False
         self.inner = Counter()
         self.last: DDPResult | None = None
         self.timed_out = self.done = False
@@ -231,6 +245,12 @@ class Stage1Run:
     @property
     def stalled_out(self) -> bool:
         return bool(self.options.stall_rounds and self.stalled >= self.options.stall_rounds)
+
+    def _crawls(self, res: DDPResult) -> bool:
+        """The round ended at its iteration limit still regularised by crawl_mu or more."""
+        mu = self.options.crawl_mu
+        return bool(mu > 0 and res.status is Status.MAX_ITERATIONS and res.history
+                    and min(h.mu for h in res.history[-10:]) >= mu)
 
     def distance(self, other: "Stage1Run") -> float:
         """How far apart two runs' current controls and modes are: max over knots and entries of
@@ -269,8 +289,9 @@ class Stage1Run:
             self.iterations += res.iterations
             self.inner[res.status.value] += 1
             self.stalled = self.stalled + 1 if res.status is Status.MAX_ITERATIONS else 0
-            # one-hot: done; a crawl: see Stage1Options.stall_rounds
-            self.done = self.one_hot or self.stalled_out or self.outer >= opts.max_outer
+            self.crawled = self._crawls(res)
+            # one-hot: done; a crawl: see Stage1Options.stall_rounds and crawl_mu
+            self.done = self.one_hot or self.stalled_out or self.crawled or self.outer >= opts.max_outer
         self.seconds += time.perf_counter() - t0
         return self
 
@@ -297,10 +318,12 @@ class Stage1Run:
             reason = f"{mixed} of {T} knots still mixed after {outer} sparsity rounds (C_ST {c_st:.3g})"
             if self.stalled_out:
                 reason += f", the last {self.stalled} ended at the iteration limit"
+            elif self.crawled:
+                reason += f", the last ended at the iteration limit with mu >= {opts.crawl_mu:g}"
             reason += "; rounded to the most likely mode"
         record = StageRecord(status, self.iterations, self.seconds, reason,
                              dict(one_hot=one_hot, outer_iterations=outer, c_st=c_st, inner=dict(self.inner),
-                                  stalled=self.stalled_out))
+                                  stalled=self.stalled_out, crawled=self.crawled))
         return Stage1Result(xs=xs, us=ws[:, :m].copy(), p=p.copy(), modes=modes, one_hot=one_hot,
                             outer_iterations=outer, iterations=self.iterations, c_st=c_st,
                             seconds=self.seconds, record=record, last=res)

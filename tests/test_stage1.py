@@ -89,6 +89,34 @@ def test_a_crawling_run_ends_its_schedule_after_stall_rounds():
     np.testing.assert_array_equal(again.p, h.p)
 
 
+def test_a_round_that_ends_at_its_limit_still_regularised_ends_the_schedule():
+    """crawl_mu: a round cut at its iteration limit with mu at or above crawl_mu over its last
+    iterations ends the schedule there (and says why); well above it, or with the rule off, the
+    schedule goes on; the round itself is the same solve either way."""
+    from dataclasses import replace
+
+    from chddp_opt.ddp import DDPOptions
+    from chddp_opt.stage1 import Stage1Options
+
+    s = make_system("box_pushing")
+    x0, goal, tol = np.zeros(3), np.array([-2.0, 0.0, np.pi / 2]), np.array([0.1, 0.1, 0.2])
+    ref = _straight(s, x0, goal, 150)
+    # one iteration per round: mu starts at 1 and one accepted step lowers it to 1 / 1.6
+    cut = Stage1Options(ddp=DDPOptions(max_iter=1), max_outer=6, stall_rounds=0)
+    mu = cut.ddp.mu_init / cut.ddp.mu_factor
+    h = solve_stage1(s, x0, goal, tol, ref, replace(cut, crawl_mu=mu * 0.99))
+    assert h.outer_iterations == 1 and h.record.details["crawled"] and not h.record.details["stalled"]
+    assert f"the last ended at the iteration limit with mu >= {mu * 0.99:g}" in h.record.reason
+    for other in (replace(cut, crawl_mu=1e3), replace(cut, crawl_mu=0.0)):
+        full = solve_stage1(s, x0, goal, tol, ref, other)
+        assert full.outer_iterations == 6 and not full.record.details["crawled"]
+    once = solve_stage1(s, x0, goal, tol, ref, replace(cut, max_outer=1))
+    np.testing.assert_array_equal(once.us, h.us)
+    np.testing.assert_array_equal(once.p, h.p)
+    with pytest.raises(ValueError, match="crawl_mu"):
+        Stage1Options(crawl_mu=-1.0)
+
+
 def test_a_run_advanced_round_by_round_is_the_run_solved_at_once():
     from chddp_opt.stage1 import Stage1Options, Stage1Run
 
