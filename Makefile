@@ -20,10 +20,19 @@ $(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt
 	$(PY) -c "from chddp_opt import bench; print('kernels (numba s per n x m, extension module):', bench.install_kernels())"
 	touch $@
 
+# the compiled models (C libraries in $CHDDP_CACHE) of the shipped systems at the default options:
+# they take a system's parameters (box size, dt, gear speeds, control bounds, footprint) at run
+# time, so after this the first solve of a problem of these systems compiles nothing, whatever its
+# parameter values (a user's own system compiles on its first solve); redone when the model code
+# changes
+$(VENV)/.models: $(VENV)/.installed chddp_opt/models.py chddp_opt/compiled.py chddp_opt/costs.py chddp_opt/objective.py chddp_opt/stage1.py chddp_opt/stage2.py $(wildcard chddp_opt/systems/*.py)
+	$(PY) -c "from chddp_opt import bench; print('compiled models (s per system):', bench.install_models())"
+	touch $@
+
 # the package's bytecode, written here: a shell with PYTHONDONTWRITEBYTECODE set (as this
 # machine's is) would otherwise compile every module from source in every process, 0.09-0.14 s of
 # each `chddp solve`; stale files are skipped by Python, and this is a no-op when up to date
-install: $(VENV)/.installed $(VENV)/.warm
+install: $(VENV)/.installed $(VENV)/.warm $(VENV)/.models
 	@$(PY) -m compileall -q chddp_opt
 
 demo: install  ## solve a shipped cluttered box-pushing problem and write its figures to out/demo

@@ -262,6 +262,37 @@ def install_kernels(systems=None) -> dict:
     return dict(out, aot=dict(path=str(path), seconds=round(time.perf_counter() - t, 1)))
 
 
+def install_models(systems=None, faces=(8, 16)) -> dict:
+    """What ``make install`` does for the compiled models: the libraries a solve of ``systems``
+    (default: those of the shipped problems) loads, at the default options: stage 1's relaxed
+    model, the objective's terms, stage 2's per-mode family for each face bucket in ``faces``
+    (the shipped problems use 8 and 16). The models take the system's parameters (box size, dt,
+    control box, footprint) at run time, so after this a problem of any of these systems, with
+    any parameter values, compiles nothing. Returns the seconds per system (0: on disk already)."""
+    from .objective import fixed_mode_model
+    from .problem import load_problem
+    from .stage1 import Stage1Options, relaxed_model
+    from .stage2 import stage2_model
+
+    if systems is None:
+        systems = sorted({load_problem(p).system for p in shipped_problems()})
+    out = {}
+    for name in systems:
+        t = time.perf_counter()
+        s = make_system(name)
+        relaxed = relaxed_model(s, Stage1Options())
+        relaxed.native()
+        relaxed.native_terms()
+        fixed_mode_model(s).native_terms()  # the objective (scores) needs only its terms
+        for f in faces:
+            family = [stage2_model(s, faces=f, mode=a) for a in range(s.n_modes)]
+            family[0].native_terms()
+            for md in family:
+                md.native()
+        out[name] = round(time.perf_counter() - t, 2)
+    return out
+
+
 def hddp_speed(T: int = 200, repeats: int = 5) -> dict:
     """Stage-1 time per DDP iteration on box pushing (goal behind the box, rotated 90 degrees)."""
     from .stage1 import reference_states, solve_stage1
@@ -396,22 +427,28 @@ exit_without_teardown(0)  # as the chddp command ends
 """
 
 _WARM_UP_SCRIPT = """
-import json, time
+import json, sys, time
 t = time.perf_counter()
 from chddp_opt import bench
 sizes = bench.install_kernels()  # as make install runs it
-print(json.dumps(dict(warm_up_s=time.perf_counter() - t, sizes=sizes)))
+t_models = time.perf_counter()
+models = bench.install_models() if sys.argv[1] == "1" else {}
+print(json.dumps(dict(warm_up_s=time.perf_counter() - t, models_s=time.perf_counter() - t_models, sizes=sizes,
+                      models=models)))
 """
 
 
-def cold_start(path: str | None = None, python: str | None = None, install: bool = True) -> dict:
+def cold_start(path: str | None = None, python: str | None = None, install: bool = True,
+               models: bool = True) -> dict:
     """A first solve in fresh processes, each with its own empty caches in a temporary folder:
 
-    - ``install`` (with ``install=True``): ``make install``'s numba warm-up (:func:`warm_up`)
-      in a fresh numba cache; seconds and the sizes compiled;
-    - ``fresh``: a fresh clone's first solve (``make demo``): empty compiled-code and IRIS
-      caches, the numba cache as the install left it (or empty, ``install=False``);
-      ``compile_s``: seconds in the C compiler (and its checks), ``libraries`` built;
+    - ``install`` (with ``install=True``): ``make install``'s kernels (:func:`install_kernels`)
+      in fresh caches, and with ``models`` its compiled models (:func:`install_models`);
+      seconds (``models_s`` of them the models), the sizes and systems;
+    - ``fresh``: a fresh clone's first solve (``make demo``): empty IRIS cache, the caches as
+      the install left them (``models=False``: no compiled model, as for a user's own system;
+      ``install=False``: nothing at all); ``compile_s``: seconds in the C compiler (and its
+      checks), ``libraries`` built;
     - ``warm_caches``: the same command again, all caches as the first left them (a user's
       second command).
 
@@ -428,7 +465,7 @@ def cold_start(path: str | None = None, python: str | None = None, install: bool
         env = dict(os.environ, CHDDP_CACHE=os.path.join(root, "compiled"),
                    NUMBA_CACHE_DIR=os.path.join(root, "numba"))
         env.pop("CHDDP_NO_COMPILE", None)
-        steps = [("install", [_WARM_UP_SCRIPT])] if install else []
+        steps = [("install", [_WARM_UP_SCRIPT, "1" if models else "0"])] if install else []
         steps += [(label, [_COLD_SCRIPT, path, os.path.join(root, "iris")]) for label in ("fresh", "warm_caches")]
         for label, args in steps:
             t = time.perf_counter()

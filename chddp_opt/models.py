@@ -41,15 +41,36 @@ import numpy as np
 
 from .compiled import compile_functions, library_of
 from .kernels import intrinsic, kernel, prepare
+from .systems import HybridSystem
 from .threads import SYMBOLIC_LOCK, on_caller
 
 
+def _structure(a):
+    """A builder argument's cache key: a system's structure (its run-time parameters aside),
+    anything else by value."""
+    return ("system", a.structure_key) if isinstance(a, HybridSystem) else a
+
+
+def _bound(model, values):
+    """A builder's model (or tuple of models) bound to a system's run-time parameters."""
+    if isinstance(model, tuple):
+        return tuple(_bound(md, values) for md in model)
+    return model.bind(values) if isinstance(model, KnotModel) and model.n_theta else model
+
+
 def model_cache(fn: Callable) -> Callable:
-    """Memoise a model builder (its arguments hash by value). A model is built once, under one
+    """Memoise a model builder (its arguments hash by value, a system by its structure:
+    :attr:`~chddp_opt.systems.HybridSystem.structure_key`). The model is returned bound to the
+    run-time parameters of the system argument (:meth:`KnotModel.bind`), so a builder must
+    use only a system's structure: its ``symbolic_*`` expressions in its ``theta``, sizes,
+    pose and angle indices, never its numbers. A model is built once, under one
     lock, on the thread that runs the solve's threads (:func:`chddp_opt.threads.on_caller`):
     CasADi's symbolic layer is not thread-safe, and a worker must not hold the lock while that
-    thread compiles for it. Hits are read without either. The 64 newest models are kept."""
+    thread compiles for it. Hits are read without either. The 64 newest models are kept, and
+    the 64 newest bound ones (by the arguments' values: a hit is one lookup)."""
     cache: dict = {}
+    bound: dict = {}
+    bound_lock = threading.Lock()
 
     def locked(key, args, kwargs):
         with SYMBOLIC_LOCK:
@@ -61,11 +82,26 @@ def model_cache(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def build(*args, **kwargs):
-        key = (args, tuple(sorted(kwargs.items())))
+        by_value = (args, tuple(sorted(kwargs.items())))
+        out = bound.get(by_value)
+        if out is not None:
+            return out
+        key = (tuple(map(_structure, args)), tuple(sorted((k, _structure(v)) for k, v in kwargs.items())))
         hit = cache.get(key)
-        return hit if hit is not None else on_caller(lambda: locked(key, args, kwargs))
+        model = hit if hit is not None else on_caller(lambda: locked(key, args, kwargs))
+        system = next((a for a in (*args, *kwargs.values()) if isinstance(a, HybridSystem)), None)
+        out = model if system is None else _bound(model, system.theta_values)
+        with bound_lock:  # a race stores one of two equal values
+            bound[by_value] = out
+            while len(bound) > 64:
+                bound.pop(next(iter(bound)))
+        return out
 
-    build.cache_clear = cache.clear
+    def cache_clear() -> None:
+        cache.clear()
+        bound.clear()
+
+    build.cache_clear = cache_clear
     return build
 
 
@@ -345,6 +381,8 @@ class KnotModel:
     terms_library: _Library = field(repr=False)
     slots: tuple[int, int, int] = (0, 1, 2)  # (diff, step, terminal_diff) in library
     offsets: dict = field(default_factory=dict)
+    n_theta: int = 0  # run-time parameters appended to r and rT (a system's, see build_models)
+    theta: tuple = ()  # their values, once bound (:meth:`bind`)
 
     _maps: dict = field(default_factory=dict, repr=False)  # (kind, T) -> mapped Function
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -352,6 +390,28 @@ class KnotModel:
     @property
     def size(self) -> int:
         return self.offsets["end"]
+
+    def bind(self, values) -> "KnotModel":
+        """This model with its run-time parameters set to ``values`` (n_theta,): the same
+        compiled functions, so one library serves every system of one structure."""
+        values = tuple(float(v) for v in np.asarray(values, float).ravel())
+        if len(values) != self.n_theta:
+            raise ValueError(f"{self.name}: {self.n_theta} run-time parameters, got {len(values)} values")
+        return replace(self, theta=values)
+
+    def knot_params(self, r) -> np.ndarray:
+        """What the compiled functions take for r: the knot parameters r (..., nr) followed by
+        the bound run-time parameters."""
+        r = np.asarray(r, float)
+        if not self.n_theta:
+            return r
+        if len(self.theta) != self.n_theta:
+            raise ValueError(f"{self.name}: its run-time parameters are not bound (KnotModel.bind)")
+        k = r.shape[-1]
+        out = np.empty((*r.shape[:-1], k + self.n_theta))
+        out[..., :k] = r
+        out[..., k:] = self.theta
+        return out
 
     @property
     def diff(self) -> ca.Function:
@@ -391,9 +451,9 @@ class KnotModel:
 
     def same_layout(self, other: "KnotModel") -> bool:
         """Both models take the same x, w, r, rT and write the same derivative rows."""
-        return ((self.n, self.m, self.nr, self.nr_terminal, self.simplex, self.offsets, self.term_names,
-                 self.terminal_term_names)
-                == (other.n, other.m, other.nr, other.nr_terminal, other.simplex, other.offsets,
+        return ((self.n, self.m, self.nr, self.nr_terminal, self.n_theta, self.simplex, self.offsets,
+                 self.term_names, self.terminal_term_names)
+                == (other.n, other.m, other.nr, other.nr_terminal, other.n_theta, other.simplex, other.offsets,
                     other.term_names, other.terminal_term_names))
 
     def _mapped(self, kind: str, T: int) -> ca.Function:
@@ -438,9 +498,9 @@ def _native_triple(md: "KnotModel"):
         return None
     # one knot through both paths: a wrong library or calling convention shows up here
     rng = np.random.default_rng(7)
-    T, n, m, nr = 1, md.n, md.m, md.nr
+    T, n, m, nr = 1, md.n, md.m, md.nr + md.n_theta
     xs, ws = rng.uniform(-0.9, 0.9, (2, n)), rng.uniform(0.05, 0.3, (T, m))
-    params, rT = rng.uniform(0.1, 0.9, (T, nr)), rng.uniform(0.1, 0.9, md.nr_terminal)
+    params, rT = rng.uniform(0.1, 0.9, (T, nr)), rng.uniform(0.1, 0.9, md.nr_terminal + md.n_theta)
     ctx, iw, w, argv, resv = _work_arrays([fns])
     D, DT = np.zeros((T, md.size)), np.zeros(1 + n + n * n)
     knot_diff(ctx, np.zeros(T, np.int64), iw, w, argv, resv, xs, ws, params, D, 0)
@@ -483,18 +543,22 @@ class CallTerm:
     then contribute 0 (padded region rows, a weight of 0). The named ``terms`` inline every call.
 
     Attributes:
-        g: SX Function (x (n,), q (nq,)) -> scalar.
+        g: SX Function (x (n,), q (nq,), s (ns,)) -> scalar.
         qs: per call, an SX (nq,) in the knot parameters (r; rT for a terminal term).
         active: per call, an SX scalar in the same parameters (0: skipped), or None (always on).
-        g_diff: SX Function (x, q) -> (value, gradient (n,), Hessian (n*n, row-major)), exact
+        g_diff: SX Function (x, q, s) -> (value, gradient (n,), Hessian (n*n, row-major)), exact
             derivatives written by hand where automatic differentiation makes long code; default
             (None): derived from g.
+        shared: an SX (ns,) in the same parameters that every call takes as its s (e.g. a
+            system's footprint among its run-time parameters), computed once per knot rather
+            than copied into each call's q; default: empty.
     """
 
     g: ca.Function
     qs: tuple
     active: tuple | None = None
     g_diff: ca.Function | None = None
+    shared: ca.SX = field(default_factory=lambda: ca.SX(0, 1))
 
     def __post_init__(self):
         if self.active is not None and len(self.active) != len(self.qs):
@@ -504,7 +568,7 @@ class CallTerm:
         """The term in x and the parameters, every call inlined (SX)."""
         out = ca.SX(0)
         for i, q in enumerate(self.qs):
-            v = self.g(x, q)
+            v = self.g(x, q, self.shared)
             out += v if self.active is None else ca.if_else(self.active[i] != 0, v, 0)
         return out
 
@@ -513,9 +577,10 @@ class CallTerm:
             return self.g_diff
         x = ca.SX.sym("x", self.g.numel_in(0))
         q = ca.SX.sym("q", self.g.numel_in(1))
-        v = self.g(x, q)
+        sh = ca.SX.sym("s", self.g.numel_in(2))
+        v = self.g(x, q, sh)
         gx = ca.gradient(v, x)
-        return ca.Function(f"{self.g.name()}_d", [x, q], [v, gx, row_major(ca.jacobian(gx, x))])
+        return ca.Function(f"{self.g.name()}_d", [x, q, sh], [v, gx, row_major(ca.jacobian(gx, x))])
 
 
 def _split(terms: dict) -> tuple[dict, dict]:
@@ -537,14 +602,14 @@ def _conditional(ct: CallTerm) -> tuple[ca.Function, ca.Function]:
         if hit is not None and hit[0] is ct.g and hit[1] is ct.g_diff:
             return hit[2], hit[3]
         g = ct.g
-        n, nq = g.numel_in(0), g.numel_in(1)
-        x, q = ca.SX.sym("x", n), ca.SX.sym("q", nq)
+        n, nq, ns = g.numel_in(0), g.numel_in(1), g.numel_in(2)
+        x, q, sh = ca.SX.sym("x", n), ca.SX.sym("q", nq), ca.SX.sym("s", ns)
         name = g.name()
-        dense = ca.Function(f"{name}_v", [x, q], [ca.densify(g(x, q))])
-        zero = ca.Function(f"{name}_v0", [x, q], [ca.DM.zeros(1, 1)])
+        dense = ca.Function(f"{name}_v", [x, q, sh], [ca.densify(g(x, q, sh))])
+        zero = ca.Function(f"{name}_v0", [x, q, sh], [ca.DM.zeros(1, 1)])
         d = ct.derivatives()
-        dv = ca.Function(f"{name}_dd", [x, q], [ca.densify(o) for o in d(x, q)])
-        dz = ca.Function(f"{name}_d0", [x, q], [ca.DM.zeros(1, 1), ca.DM.zeros(n, 1), ca.DM.zeros(n * n, 1)])
+        dv = ca.Function(f"{name}_dd", [x, q, sh], [ca.densify(o) for o in d(x, q, sh)])
+        dz = ca.Function(f"{name}_d0", [x, q, sh], [ca.DM.zeros(1, 1), ca.DM.zeros(n, 1), ca.DM.zeros(n * n, 1)])
         out = (ca.Function.conditional(f"{name}_vc", [zero], dense), ca.Function.conditional(f"{name}_dc", [dz], dv))
         _CONDITIONALS[id(g)] = (g, ct.g_diff, *out)
         return out
@@ -561,34 +626,37 @@ class _Calls:
         for ct in calls.values():
             qs.extend(ct.qs)
             acts.extend(ct.active if ct.active is not None else [ca.SX(1)] * len(ct.qs))
-        self.Q = ca.Function(f"{tag}_q", [par], [ca.densify(ca.vec(q)) for q in qs] + [ca.densify(a) for a in acts])
+        shared = [ca.densify(ca.vec(ct.shared)) for ct in calls.values()]  # once per term, not per call
+        self.Q = ca.Function(f"{tag}_q", [par], [ca.densify(ca.vec(q)) for q in qs] + [ca.densify(a) for a in acts]
+                             + shared)
         self.n_calls = len(qs)
         self._val = {name: _conditional(ct)[0] for name, ct in calls.items()}
         self._diff = {name: _conditional(ct)[1] for name, ct in calls.items()}
 
     def _each(self, par: ca.MX):
         out = self.Q(par)
-        qs, acts = out[:self.n_calls], out[self.n_calls:]
+        k = self.n_calls
+        qs, acts, shared = out[:k], out[k:2 * k], out[2 * k:]
         i = 0
-        for name, ct in self.calls.items():
+        for j, (name, ct) in enumerate(self.calls.items()):
             for _ in ct.qs:
-                yield name, acts[i], qs[i]
+                yield name, acts[i], qs[i], shared[j]
                 i += 1
 
     def value(self, x: ca.MX, par: ca.MX, only: str | None = None) -> ca.MX:
         """Sum of the calls' values (of the term ``only``, if given)."""
         total = ca.MX(0)
-        for name, a, q in self._each(par):
+        for name, a, q, sh in self._each(par):
             if only is None or name == only:
-                total += self._val[name](a, x, q)
+                total += self._val[name](a, x, q, sh)
         return total
 
     def derivatives(self, x: ca.MX, par: ca.MX, n: int) -> tuple[ca.MX, ca.MX, ca.MX]:
         """(value, gradient (n,), Hessian (n*n,)) summed over the calls (no Hessian for the
         names outside ``hess``)."""
         v, g, H = ca.MX(0), ca.MX.zeros(n, 1), ca.MX.zeros(n * n, 1)
-        for name, a, q in self._each(par):
-            cv, cg, cH = self._diff[name](a, x, q)
+        for name, a, q, sh in self._each(par):
+            cv, cg, cH = self._diff[name](a, x, q, sh)
             v, g = v + cv, g + cg
             if name in self.hess:
                 H = H + cH
@@ -597,12 +665,16 @@ class _Calls:
 
 def build_models(name: str, x: ca.SX, w: ca.SX, r: ca.SX, fs: list[ca.SX], running: dict,
                  rT: ca.SX, terminal: dict, simplex: tuple[int, int] | None = None,
-                 linearised: tuple[str, ...] = ()) -> tuple[KnotModel, ...]:
+                 linearised: tuple[str, ...] = (), theta: ca.SX | None = None) -> tuple[KnotModel, ...]:
     """Derive a family of knot models, one per dynamics in ``fs``, with one cost, one layout and
     one library (compiled when a solve first needs it): e.g. one model per mode for a problem
     whose modes are fixed, so that a knot evaluates only its own mode's dynamics (see
     :class:`OCP` ``models``). Arguments as :func:`build_model`."""
     n, m = x.numel(), w.numel()
+    nr, nr_terminal = r.numel(), rT.numel()
+    # run-time parameters: the compiled functions take them after r and after rT
+    theta = ca.SX(0, 1) if theta is None else theta
+    r, rT = ca.vertcat(r, theta), ca.vertcat(rT, theta)
     plain, calls = _split(running)
     plain_T, calls_T = _split(terminal)
     l = sum(plain.values()) if plain else ca.SX(0)
@@ -693,10 +765,11 @@ def build_models(name: str, x: ca.SX, w: ca.SX, r: ca.SX, fs: list[ca.SX], runni
     terms_library = _Library(f"{name}_terms", [
         named(f"{name}_terms", None, [x, w, r], plain, calls, run_calls, list(running)),
         named(f"{name}_tterms", None, [x, rT], plain_T, calls_T, term_calls, list(terminal))])
-    return tuple(KnotModel(name=f"{name}_m{i}" if family else name, n=n, m=m, nr=r.numel(),
-                           nr_terminal=rT.numel(), term_names=tuple(running),
+    return tuple(KnotModel(name=f"{name}_m{i}" if family else name, n=n, m=m, nr=nr,
+                           nr_terminal=nr_terminal, term_names=tuple(running),
                            terminal_term_names=tuple(terminal), simplex=simplex, library=library,
-                           terms_library=terms_library, slots=(d, st, tdiff_slot), offsets=dict(offsets))
+                           terms_library=terms_library, slots=(d, st, tdiff_slot), offsets=dict(offsets),
+                           n_theta=theta.numel())
                  for i, (d, st) in enumerate(slots_of))
 
 
@@ -722,7 +795,7 @@ def deferred_model(layout: KnotModel, name: str, build: Callable[[], KnotModel])
 
 def build_model(name: str, x: ca.SX, w: ca.SX, r: ca.SX, f: ca.SX, running: dict,
                 rT: ca.SX, terminal: dict, simplex: tuple[int, int] | None = None,
-                linearised: tuple[str, ...] = ()) -> KnotModel:
+                linearised: tuple[str, ...] = (), theta: ca.SX | None = None) -> KnotModel:
     """Derive a knot model (compiled when a solve first needs it).
 
     Args:
@@ -735,8 +808,12 @@ def build_model(name: str, x: ca.SX, w: ca.SX, r: ca.SX, f: ca.SX, running: dict
         linearised: running terms whose Hessian is left out (concave terms such as the mode
             sparsity: their linearisation bounds them from above, so the DDP model stays convex
             and a step that decreases the model decreases the cost, as in majorise-minimise).
+        theta: run-time parameters (SX symbols, e.g. a system's :attr:`HybridSystem.theta`) that
+            f and the costs may use besides r and rT: the compiled functions take them after r
+            and after rT, so one library serves every value. The model comes unbound; an OCP
+            needs it bound (:meth:`KnotModel.bind`), and then appends the values itself.
     """
-    return build_models(name, x, w, r, [f], running, rT, terminal, simplex, linearised)[0]
+    return build_models(name, x, w, r, [f], running, rT, terminal, simplex, linearised, theta)[0]
 
 
 class Evaluator:
@@ -779,6 +856,9 @@ class OCP:
         slack: optional function of the states (T+1, n) -> array of slacks that a barrier in the
             cost keeps positive (the cost is not finite where one is <= 0); the line search's
             fraction-to-boundary rule uses it (:class:`~chddp_opt.ddp.DDPOptions`).
+        knot_params, knot_terminal_params (derived): params and terminal_params followed by the
+            model's bound run-time parameters (:meth:`KnotModel.knot_params`), what the
+            compiled functions take.
     """
 
     model: KnotModel
@@ -790,6 +870,8 @@ class OCP:
     models: tuple = ()
     model_index: np.ndarray | None = None
     slack: Callable[[np.ndarray], np.ndarray] | None = None
+    knot_params: np.ndarray = field(init=False, repr=False)
+    knot_terminal_params: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self):
         md, T = self.model, self.params.shape[0]
@@ -813,6 +895,12 @@ class OCP:
             index = index.astype(np.int64)
             index.setflags(write=False)
             object.__setattr__(self, "model_index", index)
+            if any(other.theta != md.theta for other in models):
+                raise ValueError("OCP: every model in models needs the run-time parameters of model")
+        for name, v in (("knot_params", self.params), ("knot_terminal_params", self.terminal_params)):
+            a = md.knot_params(v)  # ValueError when the model's run-time parameters are not bound
+            a.setflags(write=False)
+            object.__setattr__(self, name, a)
 
     @property
     def T(self) -> int:
@@ -840,13 +928,13 @@ class OCP:
             if fn is not None:
                 vals = native_terms(fn.address, fn.mem, np.zeros(max(1, fn.sz_iw), np.int64),
                                     np.zeros(max(1, fn.sz_w)), np.zeros(fn.sz_arg, np.int64),
-                                    np.zeros(fn.sz_res, np.int64), _owned(xs), _owned(ws), _owned(self.params),
+                                    np.zeros(fn.sz_res, np.int64), _owned(xs), _owned(ws), _owned(self.knot_params),
                                     np.zeros((self.T, len(md.term_names)))).sum(axis=0)
             else:
-                vals = np.asarray(md.terms_map(self.T)(xs[:-1].T, ws.T, self.params.T)).sum(axis=1)
+                vals = np.asarray(md.terms_map(self.T)(xs[:-1].T, ws.T, self.knot_params.T)).sum(axis=1)
             out.update({k: float(v) for k, v in zip(md.term_names, vals)})
         if md.terminal_term_names:
-            vals = np.asarray(md.terminal_terms(xs[-1], self.terminal_params)).ravel()
+            vals = np.asarray(md.terminal_terms(xs[-1], self.knot_terminal_params)).ravel()
             for k, v in zip(md.terminal_term_names, vals):
                 out[k] = out.get(k, 0.0) + float(v)
         return out
@@ -868,7 +956,7 @@ class OCPData:
 
     def __init__(self, ocp: OCP):
         md, T = ocp.model, ocp.T
-        n, m, nr = md.n, md.m, md.nr
+        n, m, nr = md.n, md.m, md.nr + md.n_theta
         self.ocp = ocp
         triples = None
         if not FORCE_CASADI_MAPS:
@@ -881,7 +969,7 @@ class OCPData:
         # writable contiguous copies: the kernels take raw row addresses, and one array type
         # (numba types read-only arrays apart) means one compiled signature per kernel
         self.x0, self.params, self.terminal_params, self.lower, self.upper = (
-            _owned(v) for v in (ocp.x0, ocp.params, ocp.terminal_params, ocp.lower, ocp.upper))
+            _owned(v) for v in (ocp.x0, ocp.knot_params, ocp.knot_terminal_params, ocp.lower, ocp.upper))
         self.index = (np.array(ocp.model_index, np.int64) if ocp.models and self.native
                       else np.zeros(T, np.int64))
         if self.native:
@@ -896,10 +984,10 @@ class OCPData:
         self._diff = Evaluator(md.diff_map(T), [(T, n), (T, m), (T, nr)], [(T, md.size)])
         self._roll = Evaluator(md.rollout(T), [(n,), (T, n), (T, m), (T, m), (T, m, n), (T,), (T, m), (T, m),
                                                (T, nr)], [(T, n), (T, m), (T,)])
-        self._term = Evaluator(md.terminal_diff, [(n,), (md.nr_terminal,)], [(1 + n + n * n,)])
-        for ev, i, val in ((self._diff, 2, ocp.params), (self._roll, 0, ocp.x0), (self._roll, 6, ocp.lower),
-                           (self._roll, 7, ocp.upper), (self._roll, 8, ocp.params),
-                           (self._term, 1, ocp.terminal_params)):
+        self._term = Evaluator(md.terminal_diff, [(n,), (md.nr_terminal + md.n_theta,)], [(1 + n + n * n,)])
+        for ev, i, val in ((self._diff, 2, ocp.knot_params), (self._roll, 0, ocp.x0), (self._roll, 6, ocp.lower),
+                           (self._roll, 7, ocp.upper), (self._roll, 8, ocp.knot_params),
+                           (self._term, 1, ocp.knot_terminal_params)):
             ev.args[i][...] = val
 
     def rollout(self, xs_bar: np.ndarray, ws_bar: np.ndarray, k: np.ndarray, K: np.ndarray,

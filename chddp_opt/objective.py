@@ -35,18 +35,26 @@ def control_scale(system: HybridSystem) -> tuple[np.ndarray, np.ndarray]:
     """Centre c and scale s (m,) of the control cost (see the module docstring).
 
     Bounds are the box shared by all modes; c = clip(0, lo, hi) and s = max(hi - c, c - lo), both
-    continuous in the bounds; c = 0 and s = 1 on a dimension with an infinite (or empty) box.
+    continuous in the bounds; c = 0 and s = 1 on a dimension with an infinite (or empty) box
+    (:attr:`HybridSystem.control_scale`, computed with the system).
     """
-    lo, hi = np.max(system.lower, axis=0), np.min(system.upper, axis=0)
-    finite = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
-    centre = np.where(finite, np.clip(0.0, np.where(finite, lo, 0.0), np.where(finite, hi, 0.0)), 0.0)
-    scale = np.where(finite, np.maximum(hi - centre, centre - lo), 1.0)
-    return centre, scale
+    centre, scale = system.control_scale
+    return centre.copy(), scale.copy()
 
 
 def control_cost(system: HybridSystem, u: ca.SX, weight: float) -> ca.SX:
     c, s = control_scale(system)
     return weight * ca.sumsqr((u - ca.DM(c)) / ca.DM(s))
+
+
+def symbolic_control_cost(system: HybridSystem, u: ca.SX, weight: float) -> ca.SX:
+    """:func:`control_cost` with the centre and scale of the bounded entries taken from the
+    system's run-time parameters (``HybridSystem.symbolic_control_scale``): for the model
+    builders, so that one compiled model serves every control box."""
+    c_s, s_s = system.symbolic_control_scale()
+    centre = [c_s[i] if system.bounded[i] else ca.SX(0.0) for i in range(system.m)]  # bounded: structure
+    scale = [s_s[i] if system.bounded[i] else ca.SX(1.0) for i in range(system.m)]
+    return weight * ca.sumsqr((u - ca.vertcat(*centre)) / ca.vertcat(*scale))
 
 
 def goal_cost(system: HybridSystem, x: ca.SX, goal: ca.SX, tol: ca.SX, weight: float) -> ca.SX:
@@ -60,9 +68,10 @@ def fixed_mode_model(system: HybridSystem, weights: ObjectiveWeights = Objective
     n, m, na = system.n, system.m, system.n_modes
     x, u, p = ca.SX.sym("x", n), ca.SX.sym("u", m), ca.SX.sym("p", na)
     rT = ca.SX.sym("rT", 2 * n)  # goal, tolerance
-    f = system.relaxed(x, u, p)
-    return build_model(f"{system.name}_fixed", x, u, p, f, {"control": control_cost(system, u, weights.control)},
-                       rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], weights.goal)})
+    f = system.symbolic_relaxed(x, u, p)
+    return build_model(f"{system.name}_fixed", x, u, p, f,
+                       {"control": symbolic_control_cost(system, u, weights.control)},
+                       rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], weights.goal)}, theta=system.theta)
 
 
 def one_hot(modes: np.ndarray, n_modes: int) -> np.ndarray:

@@ -26,7 +26,7 @@ import numpy as np
 from .costs import pseudo_huber, sparsity_tent, state_error
 from .ddp import DDPOptions, DDPResult, Status, solve_ddp
 from .models import OCP, KnotModel, build_model, model_cache
-from .objective import control_cost, goal_cost
+from .objective import goal_cost, symbolic_control_cost
 from .paths import resample
 from .result import StageRecord, StageStatus
 from .systems import HybridSystem
@@ -142,16 +142,16 @@ def _relaxed_model(system: HybridSystem, tracking_delta: float, control_weight: 
     # convex, and it favours piecewise-constant mode sequences
     switching = (c_sw * 0.5 * ca.sum1(pseudo_huber(p - q_prev, switch_delta)) / float(pseudo_huber(1.0, switch_delta))
                  if nq else ca.SX(0))
-    f = system.relaxed(x, u, p)
+    f = system.symbolic_relaxed(x, u, p)
     if nq:
         f = ca.vertcat(f, p)
     rT = ca.SX.sym("rT", 2 * n)
     return build_model(
         f"{system.name}_relaxed_tv", z, w, r, f,
-        {"tracking": tracking, "control": control_cost(system, u, control_weight), "sparsity": sparsity,
+        {"tracking": tracking, "control": symbolic_control_cost(system, u, control_weight), "sparsity": sparsity,
          "switching": switching},
         rT, {"goal": goal_cost(system, x, rT[:n], rT[n:], goal_weight)}, simplex=(m, m + na),
-        linearised=("sparsity",))
+        linearised=("sparsity",), theta=system.theta)
 
 
 def reference_states(system: HybridSystem, path_xy: np.ndarray, x0: np.ndarray, goal: np.ndarray,

@@ -35,7 +35,7 @@ from .ddp import DDPOptions, DDPResult, solve_ddp
 from .environment import CollisionReport, Environment, check_trajectory, place_footprint
 from .kernels import kernel, prepare
 from .models import OCP, CallTerm, KnotModel, build_model, build_models, deferred_model, model_cache
-from .objective import ObjectiveWeights, control_cost, goal_cost, one_hot
+from .objective import ObjectiveWeights, goal_cost, one_hot, symbolic_control_cost
 from .regions import (RegionSet, RegionTest, obstacle_pieces, patch_regions, segment_regions,
                       segment_separating_regions, workspace_halfspaces)
 from .result import StageRecord, StageStatus
@@ -165,7 +165,8 @@ def _region_terms(system: HybridSystem, x: ca.SX, rows: ca.SX, faces: int) -> tu
 
 def _chunk_functions(system: HybridSystem, C: int) -> dict[str, tuple[ca.Function, ca.Function]]:
     """Value and hand-derived (value, gradient (n,), Hessian (n*n,)) functions of the two region
-    terms over one chunk of C faces, in (x, q = [A (C x 2, row-major) | b (C) | weight]):
+    terms over one chunk of C faces, in (x, q = [A (C x 2, row-major) | b (C) | weight], the
+    footprint's body-frame vertices (k x 2, row-major; none for a point)):
 
     * ``barrier``: -weight sum_i log prod_j max(b_i - a_i v_j, 0) (one log per face: the
       product of a face's vertex slacks; a slack <= 0 makes it +inf, so a trial outside the
@@ -180,11 +181,13 @@ def _chunk_functions(system: HybridSystem, C: int) -> dict[str, tuple[ca.Functio
     """
     n = system.n
     ix, iy, ith = system.pose
-    x, q = ca.SX.sym("x", n), ca.SX.sym("q", 3 * C + 1)
+    k = 0 if system.footprint is None else len(system.footprint)
+    x, q, fp = ca.SX.sym("x", n), ca.SX.sym("q", 3 * C + 1), ca.SX.sym("footprint", 2 * k)
     A, b, wgt = [(q[2 * i], q[2 * i + 1]) for i in range(C)], [q[2 * C + i] for i in range(C)], q[3 * C]
-    body = [(0.0, 0.0)] if system.footprint is None else [tuple(map(float, c)) for c in system.footprint]
+    body = [(0.0, 0.0)] if k == 0 else [(fp[2 * j], fp[2 * j + 1]) for j in range(k)]
     if ith is None:
-        ds = [(ca.SX(cx), ca.SX(cy)) for cx, cy in body]
+        ds = [(cx if isinstance(cx, ca.SX) else ca.SX(cx), cy if isinstance(cy, ca.SX) else ca.SX(cy))
+              for cx, cy in body]
     else:
         c, sn = ca.cos(x[ith]), ca.sin(x[ith])
         ds = [(c * cx - sn * cy, sn * cx + c * cy) for cx, cy in body]
@@ -247,8 +250,8 @@ def _chunk_functions(system: HybridSystem, C: int) -> dict[str, tuple[ca.Functio
                                            ("penalty", pen_v, pen_gp, pen_gt, pen_pp, pen_pt, pen_tt)):
         g, H = place(gp, gt, hpp, hpt, htt)
         tag = f"{system.name}_{name}{C}"
-        out[name] = (ca.Function(tag, [x, q], [wgt * v]),
-                     ca.Function(f"{tag}_d", [x, q], [wgt * v, wgt * g, wgt * H]))
+        out[name] = (ca.Function(tag, [x, q, fp], [wgt * v]),
+                     ca.Function(f"{tag}_d", [x, q, fp], [wgt * v, wgt * g, wgt * H]))
     return out
 
 
@@ -269,7 +272,9 @@ def _region_calls(system: HybridSystem, par: ca.SX, blocks: list[int], faces: in
             q = ca.vertcat(Ac, ca.SX.zeros(2 * (C - k)), bc, ca.SX.ones(C - k), weight)
             qs.append(q)
             active.append(ca.logic_and(on, ca.sumsqr(Ac) > 0))
-    return CallTerm(g, tuple(qs), tuple(active), gd)
+    # the footprint's vertices: entries of the system's run-time parameters, passed once per knot
+    body = [e for vertex in system.symbolic_footprint() or [] for e in vertex]
+    return CallTerm(g, tuple(qs), tuple(active), gd, shared=ca.vertcat(*body) if body else ca.SX(0, 1))
 
 
 def _region_slack(system: HybridSystem, rows1: np.ndarray, rows2: np.ndarray, faces: int):
@@ -331,6 +336,7 @@ def _stage2_models(system: HybridSystem, weights: ObjectiveWeights, faces: int,
     n, m, na = system.n, system.m, system.n_modes
     x, u = ca.SX.sym("x", n), ca.SX.sym("u", m)
     F = faces
+    theta = system.theta
     r = ca.SX.sym("r", na + 6 * F + 2)
     p, w, mu = r[:na], r[na + 6 * F], r[na + 6 * F + 1]
     fns = _chunk_functions(system, REGION_CHUNK)
@@ -341,13 +347,13 @@ def _stage2_models(system: HybridSystem, weights: ObjectiveWeights, faces: int,
     rT = ca.SX.sym("rT", 2 * n + 3 * F + 1)
     muT = rT[-1]
     barrier_T = _region_calls(system, rT, [2 * n], F, muT, "barrier", muT > 0, fns)
-    running = {"control": control_cost(system, u, weights.control), "regions": penalty, "barrier": barrier}
+    running = {"control": symbolic_control_cost(system, u, weights.control), "regions": penalty, "barrier": barrier}
     terminal = {"goal": goal_cost(system, x, rT[:n], rT[n:2 * n], weights.goal), "barrier": barrier_T}
     if modes is None:
-        return (build_model(f"{system.name}_stage2c_f{F}", x, u, r, system.relaxed(x, u, p), running,
-                            rT, terminal),)
-    return build_models(f"{system.name}_stage2c_f{F}_modes", x, u, r, [system.discrete(x, u, a) for a in modes],
-                        running, rT, terminal)
+        return (build_model(f"{system.name}_stage2c_f{F}", x, u, r, system.symbolic_relaxed(x, u, p), running,
+                            rT, terminal, theta=theta),)
+    return build_models(f"{system.name}_stage2c_f{F}_modes", x, u, r,
+                        [system.symbolic_discrete(x, u, a) for a in modes], running, rT, terminal, theta=theta)
 
 
 @dataclass(frozen=True, eq=False)

@@ -158,12 +158,18 @@ def test_stage2_line_search_reruns_the_pipelines_stage2_inputs():
 
 @pytest.mark.slow
 def test_cold_start_compiles_once_and_the_second_command_nothing():
-    out = bench.cold_start([p for p in bench.shipped_problems() if p.endswith("integrator_maze.yaml")][0])
+    """Without the installed models the first solve compiles them and the second nothing;
+    after make install's models (the shipped systems at the defaults) neither compiles."""
+    path = [p for p in bench.shipped_problems() if p.endswith("integrator_maze.yaml")][0]
+    out = bench.cold_start(path, models=False)
     assert set(out["install"]["sizes"]) == {f"{n}x{m}" for n, m in bench.kernel_sizes()}
     fresh, warm = out["fresh"], out["warm_caches"]
     assert fresh["success"] and warm["success"] and warm["cost"] == pytest.approx(fresh["cost"], rel=1e-12)
     assert fresh["libraries"] >= 1 and fresh["compile_s"] > 0
     assert warm["libraries"] == 0 and warm["compile_s"] == 0
+    installed = bench.cold_start(path)
+    assert set(installed["install"]["models"]) == {"box_pushing", "dubins_gears", "hybrid_integrator"}
+    assert installed["fresh"]["libraries"] == 0 and installed["fresh"]["cost"] == pytest.approx(fresh["cost"], rel=1e-12)
 
 
 def test_pruning_study_finds_the_same_plan_and_the_ratio_that_makes_pruning_safe():

@@ -251,16 +251,19 @@ def test_one_ocp_solved_by_two_threads_at_once():
         np.testing.assert_array_equal(r.ws, ref.ws)
 
 
-def test_models_are_cached_by_system_value():
-    """Two systems with equal values share one compiled model; a different value does not."""
+def test_models_are_cached_by_system_structure():
+    """Two systems with equal values share one compiled model and its parameters; another value
+    of a run-time parameter shares the compiled model and binds its own values."""
     from chddp_opt.objective import fixed_mode_model
     from chddp_opt.systems.box_pushing import box_pushing
 
     a, b = box_pushing(width=0.5), box_pushing(width=0.5)  # two objects, one value
     assert a is not b and a == b and hash(a) == hash(b)
-    assert fixed_mode_model(a) is fixed_mode_model(b)
+    ma, mb = fixed_mode_model(a), fixed_mode_model(b)
+    assert ma.library is mb.library and ma.theta == mb.theta
     c = box_pushing(width=0.6)
-    assert c != a and fixed_mode_model(c) is not fixed_mode_model(a)
+    mc = fixed_mode_model(c)
+    assert c != a and mc.library is ma.library and mc.theta != ma.theta
     assert make_system("box_pushing", {"width": 0.5}) is make_system("box_pushing", {"width": 0.5})
 
 

@@ -30,11 +30,12 @@ def fresh_cache(monkeypatch, tmp_path):
 
 
 def _toy(name: str, fs=None):
-    """A 2-state, 1-control model family with a CallTerm (x-only, two calls, one switchable)."""
+    """A 2-state, 1-control model family with a CallTerm (x-only, two calls, one switchable,
+    the weight r[2] shared by both calls)."""
     x, u, r = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("r", 3)
-    q = ca.SX.sym("q", 2)
-    g = ca.Function(f"{name}_g", [x, q], [q[1] * (x[0] - q[0]) ** 2 * ca.exp(0.3 * x[1])])
-    term = CallTerm(g, (ca.vertcat(r[0], r[2]), ca.vertcat(r[1], r[2])), (ca.SX(1), r[2] > 0))
+    q, s = ca.SX.sym("q", 1), ca.SX.sym("s", 1)
+    g = ca.Function(f"{name}_g", [x, q, s], [s[0] * (x[0] - q[0]) ** 2 * ca.exp(0.3 * x[1])])
+    term = CallTerm(g, (r[0], r[1]), (ca.SX(1), r[2] > 0), shared=r[2])
     fs = fs or [ca.vertcat(x[0] + 0.1 * x[1], x[1] + 0.1 * u[0])]
     rT = ca.SX.sym("rT", 1)
     return build_models(name, x, u, r, fs, {"u": 0.5 * ca.sumsqr(u), "pull": term},
@@ -94,7 +95,7 @@ def test_call_terms_equal_the_inlined_expression_and_skip_switched_off_calls():
     for weight in (0.7, 0.0, -0.4):  # -0.4: the second call is off, the first still on
         xv, uv = rng.normal(size=2), rng.normal(size=1)
         rv = np.array([0.3, -0.2, weight])
-        D = np.asarray(md.diff(xv, uv, rv)).ravel()
+        D = np.asarray(md.diff(xv, uv, md.knot_params(rv))).ravel()
         want_l, want_g, want_H = (np.asarray(v, float) for v in ref(xv, uv, rv))
         assert D[o["l"]] == pytest.approx(want_l.item(), rel=1e-13, abs=1e-15)
         np.testing.assert_allclose(D[o["lx"]:o["lx"] + 2], want_g.ravel(), rtol=1e-12, atol=1e-14)
@@ -145,7 +146,7 @@ def test_chunked_region_terms_match_the_plain_definition(name):
         outside = np.concatenate([_regions_around(system, x, rng, F, real, -0.2) for _ in range(2)])
         for rows, w, mu in ((inside, 0.0, 0.3), (outside, 40.0, 0.0)):
             rv = np.concatenate([p, rows, [w, mu]])
-            D = np.asarray(model.diff(x, u, rv)).ravel()
+            D = np.asarray(model.diff(x, u, model.knot_params(rv))).ravel()
             want_l, want_g, want_H = (np.asarray(v, float) for v in ref(x, u, rv))
             scale = 1 + np.max(np.abs(want_H))
             assert D[o["l"]] == pytest.approx(want_l.item(), rel=1e-11)
@@ -165,7 +166,7 @@ def test_barrier_is_infinite_outside_its_region():
     for b in ([5.0, 5.0, 5.0, 5.0], [0.1, 5.0, 5.0, 5.0]):  # inside; two vertices past x = 0.1
         rows = RegionSet(A=(A,), b=(np.array(b),), coverage=1.0, seconds=0.0, inflation=0.0).padded(np.array([0]), F)[0]
         rv = np.concatenate([[1, 0, 0, 0], rows, rows, [0.0, 0.1]])
-        terms = dict(zip(model.term_names, np.asarray(model.terms(x, [0.1, 0.0], rv)).ravel()))
+        terms = dict(zip(model.term_names, np.asarray(model.terms(x, [0.1, 0.0], model.knot_params(rv))).ravel()))
         assert np.isfinite(terms["barrier"]) == (b[0] == 5.0)
 
 
@@ -318,8 +319,8 @@ def test_native_cost_terms_match_the_virtual_machine():
     xs, _, cost = per.simulate(us)
     got = per.cost_terms(xs, us)
     diff_src, step_src, tdiff_src, terms_src, tterms_src = per.model.sources
-    vals = np.asarray(terms_src.map(T)(xs[:-1].T, us.T, per.params.T)).sum(axis=1)
-    tvals = np.asarray(tterms_src(xs[-1], per.terminal_params)).ravel()
+    vals = np.asarray(terms_src.map(T)(xs[:-1].T, us.T, per.knot_params.T)).sum(axis=1)
+    tvals = np.asarray(tterms_src(xs[-1], per.knot_terminal_params)).ravel()
     want = dict(zip(per.model.term_names, vals))
     for k, v in zip(per.model.terminal_term_names, tvals):
         want[k] = want.get(k, 0.0) + v

@@ -20,7 +20,7 @@ def _split(model, row):
 
 
 def _eval(model, x, w, r):
-    return _split(model, np.asarray(model.diff(x, w, r)).ravel())
+    return _split(model, np.asarray(model.diff(x, w, model.knot_params(r))).ravel())
 
 
 def _fd_check(model, x, w, r, second=True, h=1e-6):
@@ -72,7 +72,7 @@ def test_fixed_mode_derivatives_match_finite_differences(name):
         x, u = _random_point(system, rng)
         p = np.eye(system.n_modes)[a]
         goal = rng.uniform(-1, 1, system.n)
-        d = np.asarray(model.terminal_diff(x, np.concatenate([goal, np.full(system.n, 0.3)]))).ravel()
+        d = np.asarray(model.terminal_diff(x, model.knot_params(np.concatenate([goal, np.full(system.n, 0.3)])))).ravel()
         assert np.all(np.isfinite(d))
         _fd_check(model, x, u, p)
 
@@ -101,14 +101,14 @@ def test_relaxed_derivatives_match_finite_differences(name):
 
 
 def _fd_terminal(model, x, rT, h=1e-6):
-    d = np.asarray(model.terminal_diff(x, rT)).ravel()
+    d = np.asarray(model.terminal_diff(x, model.knot_params(rT))).ravel()
     n = len(x)
     lT, gx, H = d[0], d[1:1 + n], d[1 + n:].reshape(n, n)
     fd_g, fd_H = np.zeros(n), np.zeros((n, n))
     for i in range(n):
         e = np.zeros(n)
         e[i] = h
-        dp, dm = (np.asarray(model.terminal_diff(x + s * e, rT)).ravel() for s in (1, -1))
+        dp, dm = (np.asarray(model.terminal_diff(x + s * e, model.knot_params(rT))).ravel() for s in (1, -1))
         fd_g[i] = (dp[0] - dm[0]) / (2 * h)
         fd_H[:, i] = (dp[1:1 + n] - dm[1:1 + n]) / (2 * h)
     np.testing.assert_allclose(gx, fd_g, rtol=1e-5, atol=1e-6)
@@ -184,13 +184,13 @@ def test_stage2_model_with_region_terms_matches_finite_differences(name):
             x, u = _random_point(system, rng)
             p = np.eye(system.n_modes)[a]
             r = np.concatenate([p, _random_regions(rng, faces), [50.0, 0.0]])
-            terms = np.asarray(model.terms(x, u, r)).ravel()
+            terms = np.asarray(model.terms(x, u, model.knot_params(r))).ravel()
             penalised += terms[names.index("regions")] > 0
             assert terms[names.index("barrier")] == 0.0
             _fd_check(model, x, u, r, second=True, h=1e-6)
             inside = np.concatenate([_region_around(system, x, rng, faces, 0.05) for _ in range(2)])
             r = np.concatenate([p, inside, [0.0, 0.2]])
-            terms = np.asarray(model.terms(x, u, r)).ravel()
+            terms = np.asarray(model.terms(x, u, model.knot_params(r))).ravel()
             assert np.isfinite(terms[names.index("barrier")]) and terms[names.index("regions")] == 0.0
             _fd_check(model, x, u, r, second=True, h=1e-6)  # smooth: a larger step, less round-off
     assert penalised >= 1  # the penalty was active at some of the points

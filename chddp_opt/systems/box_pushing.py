@@ -32,20 +32,27 @@ def box_pushing(dt: float = 0.1, width: float = 0.5, length: float = 0.5, max_sp
     x = ca.SX.sym("x", 3)  # px, py, theta
     u = ca.SX.sym("u", 2)  # v, phi
     v, phi = u[0], u[1]
+    # run-time parameters (HybridSystem symbols), so that one compiled model serves every box
+    # size: per face the quasi-static map's coefficients, computed here as numbers (the
+    # compiled code then does the arithmetic it did with them written in as constants)
+    sym = ca.SX.sym("face", 6 * 4 + 1)
+    values, c2 = [], sym[24]
     modes = []
     for a in range(4):
         ang = a * math.pi / 2
         nx, ny = math.cos(ang), math.sin(ang)
         d = width / 2 if a % 2 == 0 else length / 2
         rx, ry = -d * nx, -d * ny  # contact at the face centre
+        values += [c**2 + rx**2, rx * ry, c**2 + ry**2, c**2 + rx**2 + ry**2, rx, ry]
+        kxx, kxy, kyy, den, rx_s, ry_s = (sym[6 * a + i] for i in range(6))
         vpx = v * (nx * ca.cos(phi) - ny * ca.sin(phi))  # v R(a pi/2) (cos phi, sin phi)
         vpy = v * (ny * ca.cos(phi) + nx * ca.sin(phi))
-        den = c**2 + rx**2 + ry**2
-        Vx = ((c**2 + rx**2) * vpx + rx * ry * vpy) / den
-        Vy = (rx * ry * vpx + (c**2 + ry**2) * vpy) / den
-        w = (rx * Vy - ry * Vx) / c**2
+        Vx = (kxx * vpx + kxy * vpy) / den
+        Vy = (kxy * vpx + kyy * vpy) / den
+        w = (rx_s * Vy - ry_s * Vx) / c2
         th = x[2]
         modes.append(ca.vertcat(ca.cos(th) * Vx - ca.sin(th) * Vy, ca.sin(th) * Vx + ca.cos(th) * Vy, w))
+    values.append(c**2)
     cone = math.radians(motion_cone_deg)
     half = np.array([width, length]) / 2
     footprint = np.array([[half[0], half[1]], [-half[0], half[1]], [-half[0], -half[1]], [half[0], -half[1]]])
@@ -66,7 +73,7 @@ def box_pushing(dt: float = 0.1, width: float = 0.5, length: float = 0.5, max_sp
         # a face change: the pusher walks to the next face, about 0.5 s = 5 steps of full-effort
         # pushing (measured, README: objective flat in 1..10 on random problems; at 10 a
         # shipped problem trades 8 % of objective for one switch fewer)
-        mode_switch_cost=5.0)
+        mode_switch_cost=5.0, symbols=sym, values=values)
 
 
 register_system("box_pushing", box_pushing,

@@ -18,7 +18,8 @@ def dubins_gears(dt: float = 0.1, gears=(1.0, 0.5, -0.5), max_curvature: float =
         raise ValueError("max_curvature, length and width must be positive")
     x = ca.SX.sym("x", 3)
     k = ca.SX.sym("k", 1)
-    modes = [ca.vertcat(g * ca.cos(x[2]), g * ca.sin(x[2]), g * k) for g in gears]
+    speed = ca.SX.sym("gear", len(gears))  # run-time parameters: one compiled model per gear count
+    modes = [ca.vertcat(g * ca.cos(x[2]), g * ca.sin(x[2]), g * k) for g in ca.vertsplit(speed)]
     hl, hw = length / 2, width / 2
     footprint = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
     labels = tuple(f"gear {g:+g} m/s" for g in gears)
@@ -26,7 +27,7 @@ def dubins_gears(dt: float = 0.1, gears=(1.0, 0.5, -0.5), max_curvature: float =
                         dt=dt, footprint=footprint, pose=(0, 1, 2), mode_labels=labels,
                         state_labels=("x", "y", "theta"), control_labels=("curvature",),
                         params=dict(gears=gears, max_curvature=max_curvature, length=length, width=width),
-                        mode_switch_cost=gear_change_costs(gears))
+                        mode_switch_cost=gear_change_costs(gears), symbols=speed, values=gears)
 
 
 def gear_change_costs(gears) -> np.ndarray:

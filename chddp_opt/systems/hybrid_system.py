@@ -47,10 +47,18 @@ class HybridSystem:
             every switch, or an (N_a, N_a) matrix whose entry [a, b] is the cost of switching from
             mode a to mode b (a problem may override it with one number, ``mode_switch_cost``);
             switching is reported as its own cost term.
+        symbols, values: run-time parameters: an SX column of symbols that the mode expressions
+            may use besides ``state`` and ``control`` (a box's size, a car's speeds), and their
+            values. Write a parameter this way rather than as a number and the compiled models
+            take it at run time: systems that differ only in these values, in dt (when
+            ``continuous``), in the control bounds (which entries are bounded aside) or in the
+            footprint's vertices share one compiled model (:attr:`structure_key`, :attr:`theta`).
 
     The system is immutable and compares by value (:attr:`key`: a hash of its discrete dynamics,
-    bounds, footprint and labels), so models compiled for one system serve every equal one;
-    compiled derivatives live in :mod:`chddp_opt.models`.
+    bounds, footprint and labels). Its numeric and symbolic pieces (:meth:`discrete`,
+    :meth:`relaxed`, :meth:`footprint_expr`) hold its values; the ``symbolic_*`` ones hold the
+    run-time parameters :attr:`theta` instead, for the model builders of
+    :mod:`chddp_opt.models`, whose compiled models serve every system of one structure.
     """
 
     def __init__(self, name: str, state: ca.SX, control: ca.SX, modes: Sequence[ca.SX],
@@ -60,7 +68,8 @@ class HybridSystem:
                  angle_indices: Sequence[int] | None = None,
                  mode_labels: Sequence[str] | None = None, state_labels: Sequence[str] | None = None,
                  control_labels: Sequence[str] | None = None, contact=None,
-                 params: dict | None = None, mode_switch_cost: float | Sequence = 0.0):
+                 params: dict | None = None, mode_switch_cost: float | Sequence = 0.0,
+                 symbols: ca.SX | None = None, values: Sequence[float] = ()):
         if not isinstance(state, ca.SX) or not isinstance(control, ca.SX):
             raise TypeError("state and control must be casadi.SX symbols")
         if not modes:
@@ -101,24 +110,88 @@ class HybridSystem:
         C.flags.writeable = False
         self.switch_costs = C  # (N_a, N_a): cost of switching from mode a to mode b
 
+        if symbols is not None and not isinstance(symbols, ca.SX):
+            raise TypeError(f"symbols: must be casadi.SX symbols, got {type(symbols).__name__}")
+        sym = ca.SX(0, 1) if symbols is None else ca.vec(symbols)
+        vals = np.asarray(values, float).ravel()
+        if not sym.is_valid_input() or sym.numel() != vals.size or not np.all(np.isfinite(vals)):
+            raise ValueError(f"symbols, values: need SX symbols and one finite value each, got "
+                             f"{sym.numel()} symbols and {vals.size} values")
+        # the control cost's centre and scale per entry (the objective's, see chddp_opt.objective):
+        # the box all modes share; c = clip(0, lo, hi), s = max(hi - c, c - lo), both continuous
+        # in the bounds; c = 0, s = 1 on an entry with an infinite (or empty) box
+        lo, hi = np.max(self.lower, axis=0), np.min(self.upper, axis=0)
+        self.bounded = np.isfinite(lo) & np.isfinite(hi) & (hi > lo)
+        self.bounded.flags.writeable = False
+        fin = self.bounded
+        centre = np.where(fin, np.clip(0.0, np.where(fin, lo, 0.0), np.where(fin, hi, 0.0)), 0.0)
+        scale = np.where(fin, np.maximum(hi - centre, centre - lo), 1.0)
+        centre.flags.writeable = scale.flags.writeable = False
+        self.control_scale = (centre, scale)
+        # the run-time parameters theta of the compiled models: the system's symbols, dt (when
+        # this class integrates), the control cost's centre and scale and the footprint's vertices
+        dt_sym = ca.SX.sym("dt") if continuous else ca.SX(0, 1)
+        c_s, s_s = ca.SX.sym("u_centre", self.m), ca.SX.sym("u_scale", self.m)
+        k = 0 if self.footprint is None else len(self.footprint)
+        fp_s = ca.SX.sym("footprint", 2 * k)  # row-major (k, 2)
+        self._theta = ca.vertcat(sym, dt_sym, c_s, s_s, fp_s)
+        theta_values = np.concatenate([vals, [self.dt] if continuous else [], centre, scale,
+                                       np.zeros(0) if k == 0 else self.footprint.ravel()])
+        theta_values.flags.writeable = False
+        self.theta_values = theta_values
+        self._scale_s, self._footprint_s = (c_s, s_s), fp_s
+
         x, u = ca.SX.sym("x", self.n), ca.SX.sym("u", self.m)
         steps = []
         for a, expr in enumerate(modes):
-            fa = ca.Function(f"f{a}", [state, control], [ca.vec(expr)])
+            try:
+                fa = ca.Function(f"f{a}", [state, control, sym], [ca.vec(expr)])
+            except RuntimeError as e:
+                raise ValueError(f"mode {a}: its dynamics use symbols other than the state, the control and "
+                                 f"the run-time parameters (symbols)") from e
             if fa.numel_out(0) != self.n:
                 raise ValueError(f"mode {a}: dynamics have {fa.numel_out(0)} entries, state has {self.n}")
-            steps.append(INTEGRATORS[integrator](fa, x, u, self.dt) if continuous else fa(x, u))
+            f2 = lambda xx, uu, fa=fa: fa(xx, uu, sym)  # noqa: E731 - the integrators take f(x, u)
+            steps.append(INTEGRATORS[integrator](f2, x, u, dt_sym) if continuous else f2(x, u))
         self._x, self._u = x, u
-        self._steps = steps  # discrete maps F_a(x, u), SX in (x, u)
+        self._steps = steps  # discrete maps F_a(x, u), SX in (x, u, theta)
+        # the same with the values in (CasADi folds the constants)
+        self._num_steps = list(ca.substitute(steps, [self._theta], [ca.SX(ca.DM(theta_values))]))
 
-    # -- symbolic pieces used by the model compiler ------------------------------------------
+    # -- symbolic pieces ---------------------------------------------------------------------
     def discrete(self, x: ca.SX, u: ca.SX, mode: int) -> ca.SX:
-        """Next state of mode ``mode`` (symbolic)."""
-        return ca.substitute(self._steps[mode], ca.vertcat(self._x, self._u), ca.vertcat(x, u))
+        """Next state of mode ``mode`` (symbolic in x and u, with this system's values)."""
+        return ca.substitute(self._num_steps[mode], ca.vertcat(self._x, self._u), ca.vertcat(x, u))
 
     def relaxed(self, x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
         """Relaxed dynamics ``sum_a p_a F_a(x, u)`` (linear in p)."""
         return sum(p[a] * self.discrete(x, u, a) for a in range(self.n_modes))
+
+    @property
+    def theta(self) -> ca.SX:
+        """The run-time parameters (SX column) of the ``symbolic_*`` pieces; their values are
+        :attr:`theta_values` (the system's symbols, dt, the shared control box, the footprint)."""
+        return self._theta
+
+    def symbolic_discrete(self, x: ca.SX, u: ca.SX, mode: int) -> ca.SX:
+        """:meth:`discrete` in the run-time parameters :attr:`theta` instead of their values."""
+        return ca.substitute(self._steps[mode], ca.vertcat(self._x, self._u), ca.vertcat(x, u))
+
+    def symbolic_relaxed(self, x: ca.SX, u: ca.SX, p: ca.SX) -> ca.SX:
+        """:meth:`relaxed` in :attr:`theta`."""
+        return sum(p[a] * self.symbolic_discrete(x, u, a) for a in range(self.n_modes))
+
+    def symbolic_control_scale(self) -> tuple[ca.SX, ca.SX]:
+        """:attr:`control_scale` (the control cost's centre and scale, (m,) each) as entries of
+        :attr:`theta`."""
+        return self._scale_s
+
+    def symbolic_footprint(self) -> list[tuple[ca.SX, ca.SX]] | None:
+        """The footprint's body-frame vertices as entries of :attr:`theta` (None for a point)."""
+        if self.footprint is None:
+            return None
+        fp = self._footprint_s
+        return [(fp[2 * i], fp[2 * i + 1]) for i in range(len(self.footprint))]
 
     @lazy(lock=_LOCK)
     def _step_fn(self) -> ca.Function:
@@ -127,7 +200,7 @@ class HybridSystem:
 
     @lazy(lock=_LOCK)
     def _all_steps_fn(self) -> ca.Function:
-        return ca.Function("all_steps", [self._x, self._u], [ca.vertcat(*self._steps)])
+        return ca.Function("all_steps", [self._x, self._u], [ca.vertcat(*self._num_steps)])
 
     # -- numeric helpers --------------------------------------------------------------------
     def step(self, x: np.ndarray, u: np.ndarray, mode: int) -> np.ndarray:
@@ -210,6 +283,19 @@ class HybridSystem:
         h.update(repr((self.dt, self.pose, self.angle_indices, self.mode_labels, self.state_labels,
                        self.control_labels)).encode())
         h.update(self.switch_costs.tobytes())
+        return h.hexdigest()[:24]
+
+    @lazy(lock=_LOCK)
+    def structure_key(self) -> str:
+        """Structure key: equal for two systems whose dynamics are the same expressions in the
+        state, the control and :attr:`theta` (whatever its values) and whose sizes, pose, angle
+        indices, footprint vertex count and finite control bounds agree: one compiled model
+        serves them all (:func:`chddp_opt.models.model_cache`)."""
+        h = hashlib.sha256(self.name.encode())
+        h.update(ca.Function("structure", [self._x, self._u, self._theta], [ca.vertcat(*self._steps)]
+                             ).serialize().encode())
+        h.update(repr((self.n, self.m, self.n_modes, self._theta.numel(), self.pose, self.angle_indices,
+                       None if self.footprint is None else len(self.footprint), self.bounded.tolist())).encode())
         return h.hexdigest()[:24]
 
     def __eq__(self, other: object) -> bool:
