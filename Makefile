@@ -20,12 +20,13 @@ $(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt
 	$(PY) -c "from chddp_opt import bench; print('kernels (numba s per n x m, extension module):', bench.install_kernels())"
 	touch $@
 
-# the compiled models (C libraries in $CHDDP_CACHE) of the shipped systems at the default options:
-# they take a system's parameters (box size, dt, gear speeds, control bounds, footprint) at run
-# time, so after this the first solve of a problem of these systems compiles nothing, whatever its
-# parameter values (a user's own system compiles on its first solve); redone when the model code
-# changes
-$(VENV)/.models: $(VENV)/.installed chddp_opt/models.py chddp_opt/compiled.py chddp_opt/costs.py chddp_opt/objective.py chddp_opt/stage1.py chddp_opt/stage2.py $(wildcard chddp_opt/systems/*.py)
+# the compiled models (C libraries in $CHDDP_CACHE) of the shipped problems' systems at the default
+# options: they take a system's parameter values (box size, dt, gear speeds, control bounds,
+# footprint) at run time, so after this the first solve of a problem of these systems compiles
+# nothing, whatever those values (another structure, e.g. another number of gears, or a user's own
+# system compiles on its first solve); redone when the model code changes (after the kernels: both
+# write caches)
+$(VENV)/.models: $(VENV)/.installed chddp_opt/models.py chddp_opt/compiled.py chddp_opt/costs.py chddp_opt/objective.py chddp_opt/stage1.py chddp_opt/stage2.py chddp_opt/bench.py $(wildcard chddp_opt/systems/*.py) $(wildcard problems/*.yaml) | $(VENV)/.warm
 	$(PY) -c "from chddp_opt import bench; print('compiled models (s per system):', bench.install_models())"
 	touch $@
 

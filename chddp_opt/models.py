@@ -82,11 +82,11 @@ def model_cache(fn: Callable) -> Callable:
 
     @functools.wraps(fn)
     def build(*args, **kwargs):
-        by_value = (args, tuple(sorted(kwargs.items())))
+        key = (tuple(map(_structure, args)), tuple(sorted((k, _structure(v)) for k, v in kwargs.items())))
+        by_value = (key, args, tuple(sorted(kwargs.items())))  # equal values of another structure apart
         out = bound.get(by_value)
         if out is not None:
             return out
-        key = (tuple(map(_structure, args)), tuple(sorted((k, _structure(v)) for k, v in kwargs.items())))
         hit = cache.get(key)
         model = hit if hit is not None else on_caller(lambda: locked(key, args, kwargs))
         system = next((a for a in (*args, *kwargs.values()) if isinstance(a, HybridSystem)), None)
@@ -877,6 +877,8 @@ class OCP:
         md, T = self.model, self.params.shape[0]
         if self.params.shape != (T, md.nr) or self.lower.shape != (T, md.m) or self.upper.shape != (T, md.m):
             raise ValueError(f"OCP: params must be ({T}, {md.nr}) and bounds ({T}, {md.m})")
+        if np.shape(self.terminal_params) != (md.nr_terminal,):
+            raise ValueError(f"OCP: terminal_params must be ({md.nr_terminal},), got {np.shape(self.terminal_params)}")
         for name in ("x0", "params", "terminal_params", "lower", "upper"):
             a = np.array(getattr(self, name), float)
             a.setflags(write=False)

@@ -61,7 +61,7 @@ class Stage1Options:
             its later rounds do the same. On the 9 shipped and 72 seeded random problems
             (two sets of 36) the plans were the same, bit for bit, with 1e3 (the runs that
             crawl there sit at 3e3-5e4) for 0.83x the one-thread time on box_medium and
-            box_hard; at 1e2 one random Dubins plan changed (its winning run ends its first
+            box_hard (0.88x on two threads); at 1e2 one random Dubins plan changed (its winning run ends its first
             round at mu 281, then converges). Its rounded sequence still joins the portfolio.
         ddp: options of each inner DDP solve.
     """

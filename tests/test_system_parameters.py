@@ -77,6 +77,15 @@ def test_symbols_and_values_are_checked():
         HybridSystem("p", x, u, [x + k[0] * u], [-1.0], [1.0], pose=(0, 1, None), symbols=k, values=[1.0, np.nan])
     with pytest.raises(TypeError, match="symbols: must be casadi.SX symbols, got list"):
         HybridSystem("p", x, u, [x + u], [-1.0], [1.0], pose=(0, 1, None), symbols=[1.0], values=[1.0])
+    with pytest.raises(ValueError, match="symbols: must be a column of symbols, got 1x2"):
+        HybridSystem("p", x, u, [x + u], [-1.0], [1.0], pose=(0, 1, None), symbols=k.T, values=[1.0, 2.0])
+    with pytest.raises(ValueError, match="values: must be numbers"):
+        HybridSystem("p", x, u, [x + u], [-1.0], [1.0], pose=(0, 1, None), symbols=k, values=["a", 2.0])
+    with pytest.raises(ValueError, match="symbols: must be new symbols, each once"):
+        HybridSystem("p", x, u, [x + u], [-1.0], [1.0], pose=(0, 1, None), symbols=ca.vertcat(k[0], k[0]),
+                     values=[1.0, 2.0])
+    with pytest.raises(ValueError, match="symbols: must be new symbols, each once"):
+        HybridSystem("p", x, u, [x + u], [-1.0], [1.0], pose=(0, 1, None), symbols=x[0], values=[1.0])
     with pytest.raises(ValueError, match="mode 0: its dynamics use symbols other than"):
         HybridSystem("p", x, u, [x + k[0] * u], [-1.0], [1.0], pose=(0, 1, None))
     s = HybridSystem("p", x, u, [ca.vertcat(k[0] * u, k[1] * u)], [-1.0], [1.0], pose=(0, 1, None),

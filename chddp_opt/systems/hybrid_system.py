@@ -112,11 +112,21 @@ class HybridSystem:
 
         if symbols is not None and not isinstance(symbols, ca.SX):
             raise TypeError(f"symbols: must be casadi.SX symbols, got {type(symbols).__name__}")
-        sym = ca.SX(0, 1) if symbols is None else ca.vec(symbols)
-        vals = np.asarray(values, float).ravel()
+        if symbols is not None and symbols.size2() != 1:
+            raise ValueError(f"symbols: must be a column of symbols, got {symbols.size1()}x{symbols.size2()}")
+        sym = ca.SX(0, 1) if symbols is None else symbols
+        try:
+            vals = np.asarray(values, float).ravel()
+        except (TypeError, ValueError):
+            raise ValueError(f"values: must be numbers, got {values!r}"[:160]) from None
         if not sym.is_valid_input() or sym.numel() != vals.size or not np.all(np.isfinite(vals)):
             raise ValueError(f"symbols, values: need SX symbols and one finite value each, got "
                              f"{sym.numel()} symbols and {vals.size} values")
+        try:  # each symbol once, and none of them a state or control entry
+            ca.Function("inputs", [ca.vertcat(state, control, sym)], [ca.SX(0)])
+        except RuntimeError:
+            raise ValueError("symbols: must be new symbols, each once (not entries of the state or the "
+                             "control)") from None
         # the control cost's centre and scale per entry (the objective's, see chddp_opt.objective):
         # the box all modes share; c = clip(0, lo, hi), s = max(hi - c, c - lo), both continuous
         # in the bounds; c = 0, s = 1 on an entry with an infinite (or empty) box
