@@ -239,9 +239,10 @@ def install_kernels(systems=None) -> dict:
     """What ``make install`` does for the kernels (:mod:`chddp_opt.kernels`): numba's on-disk
     cache for every size of ``systems`` (:func:`warm_up`, the fallback), then this code's
     extension module of them unless it is there and intact. A build that fails (no C compiler)
-    is one warning line: the kernels then run as numba compiles them. Returns numba's seconds
-    per size and ``aot``: the module's path and build seconds (0 when it was there), or the
-    error."""
+    is one warning line: the kernels then run as numba compiles them. Modules of other versions
+    of the kernels' source are swept, all but the newest 4 (:func:`chddp_opt.kernels.sweep`).
+    Returns numba's seconds per size, ``swept`` (the modules removed, when any) and ``aot``: the
+    module's path and build seconds (0 when it was there), or the error."""
     import sys
 
     from . import kernels
@@ -249,6 +250,9 @@ def install_kernels(systems=None) -> dict:
 
     out = warm_up(systems, processes=0)
     path = kernels.library_path()
+    swept = kernels.sweep()  # modules of older source versions, all but the newest few
+    if swept:
+        out["swept"] = swept
     if path.exists() and _intact(path):
         return dict(out, aot=dict(path=str(path), seconds=0.0))
     t = time.perf_counter()

@@ -188,6 +188,31 @@ def library_path() -> Path:
     return cache_dir().parent / "kernels" / f"_kernels_{_key()}{importlib.machinery.EXTENSION_SUFFIXES[0]}"
 
 
+def sweep(keep: int = 4) -> list[str]:
+    """Remove the extension modules (with their checksum and kinds files) of other versions of
+    the kernels' source from the cache folder, all but the ``keep`` newest; this code's module
+    stays. Returns the names removed. (A process that loaded one keeps its mapping: removing
+    the file does not unload it.)"""
+    from .compiled import _sidecar
+
+    here = library_path()
+    folder = here.parent
+    if not folder.is_dir():
+        return []
+    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+    modules = sorted((p for p in folder.glob(f"_kernels_*{suffix}") if p != here),
+                     key=lambda p: p.stat().st_mtime, reverse=True)
+    removed = []
+    for p in modules[max(0, keep - 1):]:  # this code's module counts as one of the kept
+        for f in (p, _kinds_file(p), _sidecar(p)):
+            try:
+                f.unlink()
+            except FileNotFoundError:
+                pass
+        removed.append(p.name)
+    return removed
+
+
 def _kinds_file(path: Path) -> Path:
     return path.with_name(path.name + ".kinds.json")
 

@@ -170,6 +170,30 @@ def test_an_install_without_a_working_compiler_warns_once_and_leaves_numba(tmp_p
     assert not list((cache / "kernels").glob("*")), list((cache / "kernels").glob("*"))
 
 
+def test_sweep_keeps_this_module_and_the_newest_others(tmp_path, monkeypatch):
+    """Modules of other source versions beyond the newest few go, with their checksum and
+    kinds files; this code's module stays whatever its age; other files are left alone."""
+    import importlib.machinery
+    import os
+
+    monkeypatch.setenv("CHDDP_CACHE", str(tmp_path))
+    here = kernels.library_path()
+    here.parent.mkdir(parents=True)
+    suffix = importlib.machinery.EXTENSION_SUFFIXES[0]
+    names = [here.name] + [f"_kernels_{i:016x}{suffix}" for i in range(6)]
+    for age, name in enumerate(names[1:] + names[:1]):  # others newest first, this code's the oldest
+        for f in (name, name + ".sha256", name + ".kinds.json"):
+            (here.parent / f).write_text("x")
+            os.utime(here.parent / f, (1e9 - 100 * age, 1e9 - 100 * age))
+    (here.parent / "notes.txt").write_text("mine")
+    removed = kernels.sweep(keep=3)
+    assert removed == names[3:]  # kept: this one and the two newest others
+    left = sorted(p.name for p in here.parent.iterdir())
+    want = sorted([f for n in names[:3] for f in (n, n + ".sha256", n + ".kinds.json")] + ["notes.txt"])
+    assert left == want
+    assert kernels.sweep(keep=3) == []
+
+
 def test_prepare_refuses_what_is_not_a_kernel():
     with pytest.raises(TypeError, match="is not a kernel"):
         kernels.prepare(len, [])
