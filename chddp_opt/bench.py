@@ -270,9 +270,10 @@ def install_models(systems=None, faces=(8, 16)) -> dict:
     """What ``make install`` does for the compiled models: the libraries a solve of ``systems``
     (default: those of the shipped problems) loads, at the default options: stage 1's relaxed
     model, the objective's terms, stage 2's per-mode family for each face bucket in ``faces``
-    (the shipped problems use 8 and 16). The models take the system's parameters (box size, dt,
-    control box, footprint) at run time, so after this a problem of any of these systems, with
-    any parameter values, compiles nothing. Returns the seconds per system (0: on disk already)."""
+    (the shipped problems use 8 and 16). The models take the system's parameter values (box
+    size, dt, gear speeds, control box, footprint) at run time, so after this a problem of these
+    systems compiles nothing whatever those values (another structure, e.g. another number of
+    gears, does). Returns the seconds per system (loading only, 0.1-0.2 s, when on disk)."""
     from .objective import fixed_mode_model
     from .problem import load_problem
     from .stage1 import Stage1Options, relaxed_model
