@@ -184,10 +184,9 @@ def _chunk_functions(system: HybridSystem, C: int) -> dict[str, tuple[ca.Functio
     k = 0 if system.footprint is None else len(system.footprint)
     x, q, fp = ca.SX.sym("x", n), ca.SX.sym("q", 3 * C + 1), ca.SX.sym("footprint", 2 * k)
     A, b, wgt = [(q[2 * i], q[2 * i + 1]) for i in range(C)], [q[2 * C + i] for i in range(C)], q[3 * C]
-    body = [(0.0, 0.0)] if k == 0 else [(fp[2 * j], fp[2 * j + 1]) for j in range(k)]
+    body = [(ca.SX(0.0), ca.SX(0.0))] if k == 0 else [(fp[2 * j], fp[2 * j + 1]) for j in range(k)]
     if ith is None:
-        ds = [(cx if isinstance(cx, ca.SX) else ca.SX(cx), cy if isinstance(cy, ca.SX) else ca.SX(cy))
-              for cx, cy in body]
+        ds = body
     else:
         c, sn = ca.cos(x[ith]), ca.sin(x[ith])
         ds = [(c * cx - sn * cy, sn * cx + c * cy) for cx, cy in body]
