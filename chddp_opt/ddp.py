@@ -286,14 +286,19 @@ def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, no_eq, nshape, mshape)
 
 
 @kernel(sizes=("nshape", "mshape"), cache=True, nogil=True)
-def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recompute, mu, lower, upper, a,
-              k, K, free, qp_iter, nshape, mshape):
+def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, fxs, fws, recompute, mu, lower, upper,
+              a, k, K, free, qp_iter, nshape, mshape):
     """Riccati sweep about (xs (T+1, n), ws (T, m)), fused with the derivatives.
 
     With ``recompute`` and a native model (ctx[0, 0] != 0, see :class:`~chddp_opt.models.OCPData`)
     each knot's derivatives D[t] (row layout of :mod:`chddp_opt.models`) are evaluated just
     before the knot is used (they stay in D for a retry with a larger mu); otherwise D (T, S)
-    and DT (1 + n + n*n,) must hold them already. Step bounds are lower - ws, upper - ws.
+    and DT (1 + n + n*n,) must hold them already. fxs, fws: where f_x and f_w can be nonzero
+    (:func:`chddp_opt.models.jacobian_columns`). The products skip terms that are exactly 0:
+    the structural zeros of f_x and f_w (stage 1's box pushing: 44 of f_x's 49 entries, 20 of
+    f_w's 42) and, in the value function's update, the rows of K of clamped controls (3.4 of 6
+    per knot in box pushing's stage 1). They add the other terms in the dense order, so the
+    sums are the same bits. Step bounds are lower - ws, upper - ws.
     Writes k (T, m), K (T, m, n), free (T, m). Returns (code, dV1, dV2, step_norm): code QP_OK or
     the failing knot QP's code; expected cost change alpha dV1 + alpha^2 dV2;
     step_norm = mean_t max_i |k_ti| / (|w_ti| + 1).
@@ -345,43 +350,55 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recomput
         if native:
             knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t)
         row = D[t]
+        # column c of f_x (f_w) can be nonzero in rows fxs[n + 1 + p] (fws[m + 1 + p]),
+        # p in [fxs[c], fxs[c + 1]), ascending. Each product is accumulated entry by entry over
+        # those rows only (each entry's sum in the dense order), the inner loop over a whole
+        # row or column of compile-time length
         for i in range(n):
             for j in range(n):
-                s = 0.0
-                for q in range(n):
-                    s += Vxx[i, q] * row[o_fx + q * n + j]
-                VF[i, j] = s
+                VF[i, j] = 0.0
+                Qxx[i, j] = row[o_lxx + i * n + j]
             for j in range(m):
-                s = 0.0
-                for q in range(n):
-                    s += Vxx[i, q] * row[o_fw + q * m + j]
-                VW[i, j] = s
+                VW[i, j] = 0.0
+        for c in range(n):
+            for p in range(fxs[c], fxs[c + 1]):
+                q = fxs[n + 1 + p]
+                f = row[o_fx + q * n + c]
+                for i in range(n):
+                    VF[i, c] += Vxx[i, q] * f
+        for c in range(m):
+            for p in range(fws[c], fws[c + 1]):
+                q = fws[m + 1 + p]
+                f = row[o_fw + q * m + c]
+                for i in range(n):
+                    VW[i, c] += Vxx[i, q] * f
         for i in range(n):
             s = row[o_lx + i]
-            for q in range(n):
-                s += row[o_fx + q * n + i] * Vx[q]
+            for p in range(fxs[i], fxs[i + 1]):
+                q = fxs[n + 1 + p]
+                f = row[o_fx + q * n + i]
+                s += f * Vx[q]
+                for j in range(n):
+                    Qxx[i, j] += f * VF[q, j]
             Qx[i] = s
-            for j in range(i, n):  # symmetric
-                s = row[o_lxx + i * n + j]
-                for q in range(n):
-                    s += row[o_fx + q * n + i] * VF[q, j]
-                Qxx[i, j] = s
-                Qxx[j, i] = s
+        for i in range(n):  # symmetric: the upper triangle's sums, as the dense pass took
+            for j in range(i + 1, n):
+                Qxx[j, i] = Qxx[i, j]
         for i in range(m):
             s = row[o_lw + i]
-            for q in range(n):
-                s += row[o_fw + q * m + i] * Vx[q]
-            Qu[i] = s
             for j in range(n):
-                s = row[o_lwx + i * n + j]
-                for q in range(n):
-                    s += row[o_fw + q * m + i] * VF[q, j]
-                Qux[i, j] = s
+                Qux[i, j] = row[o_lwx + i * n + j]
             for j in range(m):
-                s = row[o_lww + i * m + j]
-                for q in range(n):
-                    s += row[o_fw + q * m + i] * VW[q, j]
-                Quu[i, j] = s
+                Quu[i, j] = row[o_lww + i * m + j]
+            for p in range(fws[i], fws[i + 1]):
+                q = fws[m + 1 + p]
+                f = row[o_fw + q * m + i]
+                s += f * Vx[q]
+                for j in range(n):
+                    Qux[i, j] += f * VF[q, j]
+                for j in range(m):
+                    Quu[i, j] += f * VW[q, j]
+            Qu[i] = s
         for i in range(m):
             for j in range(m):
                 Huu[i, j] = 0.5 * (Quu[i, j] + Quu[j, i])
@@ -419,19 +436,42 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, recomput
             for r in range(m):
                 s += Kt[r, i] * (qd[r] + Qu[r]) + Qux[r, i] * d[r]
             Vx[i] = s
-        for r in range(m):  # Quu K, once per knot (the same sums as inline, so the same bits)
-            for j in range(n):
-                qk = 0.0
-                for c in range(m):
-                    qk += Quu[r, c] * Kt[c, j]
-                QK[r, j] = qk
-        for i in range(n):
-            for j in range(i, n):
-                s = Qxx[i, j]
-                for r in range(m):
-                    s += Kt[r, i] * (QK[r, j] + Qux[r, j]) + Qux[r, i] * Kt[r, j]
-                Vxx[i, j] = s
-                Vxx[j, i] = s
+        nk = 0  # the rows of K that can be nonzero (a clamped control's row is exactly 0)
+        for r in range(m):
+            if free[t, r]:
+                idx[nk] = r
+                nk += 1
+        if nk == m:
+            for r in range(m):  # Quu K, once per knot (the same sums as inline, so the same bits)
+                for j in range(n):
+                    qk = 0.0
+                    for c in range(m):
+                        qk += Quu[r, c] * Kt[c, j]
+                    QK[r, j] = qk
+            for i in range(n):
+                for j in range(i, n):
+                    s = Qxx[i, j]
+                    for r in range(m):
+                        s += Kt[r, i] * (QK[r, j] + Qux[r, j]) + Qux[r, i] * Kt[r, j]
+                    Vxx[i, j] = s
+                    Vxx[j, i] = s
+        else:  # the same sums without the zero rows' terms (each exactly 0), in the same order
+            for p in range(nk):
+                r = idx[p]
+                for j in range(n):
+                    qk = 0.0
+                    for pc in range(nk):
+                        c = idx[pc]
+                        qk += Quu[r, c] * Kt[c, j]
+                    QK[r, j] = qk
+            for i in range(n):
+                for j in range(i, n):
+                    s = Qxx[i, j]
+                    for p in range(nk):
+                        r = idx[p]
+                        s += Kt[r, i] * (QK[r, j] + Qux[r, j]) + Qux[r, i] * Kt[r, j]
+                    Vxx[i, j] = s
+                    Vxx[j, i] = s
     return QP_OK, dV1, dV2, step_sum / T if T else 0.0
 
 
@@ -450,7 +490,7 @@ def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
     runs it, so that no first solve pays numba's compile (3-4 s per size and 5 s for the rest,
     more on a loaded machine). Stage 1 solves with m = controls + modes, stage 2 with m =
     controls."""
-    from .models import kernel_arrays, warm_up as warm_models
+    from .models import jacobian_columns, kernel_arrays, warm_up as warm_models
 
     warm_models()
     out = {}
@@ -461,8 +501,10 @@ def warm_up(sizes=((3, 2),)) -> dict[tuple[int, int], float]:
         D = np.zeros((T, n + n * n + n * m + 1 + n + m + n * n + m * n + m * m))
         DT = np.zeros(1 + n + n * n)
         lo, hi = np.full((T, m), -1.0), np.full((T, m), 1.0)
-        prepare(_backward, *kernel_arrays(), xs, ws, np.zeros((T, 0)), np.zeros(0), D, DT, False, 1.0, lo, hi,
-                np.zeros(m), np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_), 5, *_dims(n, m))
+        fxs, fws = jacobian_columns(n, m)
+        prepare(_backward, *kernel_arrays(), xs, ws, np.zeros((T, 0)), np.zeros(0), D, DT, fxs, fws, False, 1.0,
+                lo, hi, np.zeros(m), np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_), 5,
+                *_dims(n, m))
         prepare(_linear_rollout, D, np.zeros((T, m)), np.zeros((T, m, n)), *_dims(n, m), np.zeros((T + 1, n)))
         out[(n, m)] = time.perf_counter() - t
     return out
@@ -679,8 +721,8 @@ def _backward_pass(data: OCPData, xs: np.ndarray, ws: np.ndarray, recompute: boo
     if recompute and not data.native:
         data.derivatives(xs, ws)
     return _backward(data.ctx, data.index, data.iw, data.w, data.argv, data.resv, xs, ws, data.params,
-                     data.terminal_params, data.D, data.DT, recompute, mu, data.lower, data.upper, a,
-                     k, K, free, qp_iter, *_dims(data.ocp.model.n, data.ocp.model.m))
+                     data.terminal_params, data.D, data.DT, data.fxs, data.fws, recompute, mu, data.lower,
+                     data.upper, a, k, K, free, qp_iter, *_dims(data.ocp.model.n, data.ocp.model.m))
 
 
 def _steps(alphas: tuple[float, ...], limit: float) -> tuple[float, ...]:
@@ -765,8 +807,9 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
     history: list[IterationInfo] = []
     status = Status.MAX_ITERATIONS
     it = 0
+    moved = True  # (xs, ws) changed since the derivatives in data were made
     for it in range(1, options.max_iter + 1):
-        recompute = True
+        recompute, moved = moved, False
         while True:  # backward pass, raising mu until every knot QP is convex and settles
             code, dV1, dV2, step_norm = _backward_pass(data, xs, ws, recompute, mu, a, k, K, free,
                                                         options.qp_iter)
@@ -805,7 +848,7 @@ def solve_ddp(ocp: OCP, ws_init: np.ndarray, options: DDPOptions = DDPOptions(),
         rollouts += trials
         if accepted:
             improvement = cost - cn
-            xs, ws = xn, wn
+            xs, ws, moved = xn, wn, True
             prev, cost = cost, cn
             dmu = min(dmu / options.mu_factor, 1.0 / options.mu_factor)
             mu = mu * dmu if mu * dmu > options.mu_min else 0.0

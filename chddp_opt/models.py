@@ -383,6 +383,8 @@ class KnotModel:
     offsets: dict = field(default_factory=dict)
     n_theta: int = 0  # run-time parameters appended to r and rT (a system's, see build_models)
     theta: tuple = ()  # their values, once bound (:meth:`bind`)
+    # where f_x and f_w can be nonzero (row-major indices), None: anywhere (see jacobian_columns)
+    jacobian: tuple[tuple[int, ...], tuple[int, ...]] | None = None
 
     _maps: dict = field(default_factory=dict, repr=False)  # (kind, T) -> mapped Function
     _lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
@@ -515,6 +517,33 @@ def _native_triple(md: "KnotModel"):
                       stacklevel=3)
         return None
     return fns
+
+
+def jacobian_columns(n: int, m: int, models=()) -> tuple[np.ndarray, np.ndarray]:
+    """Where the knot derivatives f_x (n, n) and f_w (n, m) written by ``models`` can be
+    nonzero, for the backward pass (:func:`chddp_opt.ddp._backward`): per matrix, int64
+    ``[ptr (columns + 1) | rows]``, column c's rows ``rows[ptr[c]:ptr[c + 1]]`` ascending (compressed
+    columns). The union of the models' ``jacobian``; every entry when one has none (or none is
+    given)."""
+    pats = [md.jacobian for md in models]
+    out = []
+    for which, cols in ((0, n), (1, m)):
+        if not pats or any(p is None for p in pats):
+            nz = set(range(n * cols))
+        else:
+            nz = set().union(*(p[which] for p in pats))
+        ptr, rows = [0], []
+        for c in range(cols):
+            rows += [q for q in range(n) if q * cols + c in nz]
+            ptr.append(len(rows))
+        out.append(np.array(ptr + rows, np.int64))
+    return out[0], out[1]
+
+
+def _nonzeros(J: ca.SX) -> tuple[int, ...]:
+    """J's structural nonzeros as row-major flat indices."""
+    rows, cols = J.sparsity().get_triplet()
+    return tuple(sorted(r * J.size2() + c for r, c in zip(rows, cols)))
 
 
 def _work_arrays(triples) -> tuple[np.ndarray, ...]:
@@ -712,9 +741,13 @@ def build_models(name: str, x: ca.SX, w: ca.SX, r: ca.SX, fs: list[ca.SX], runni
 
     sources, slots_of = [], []
     family = len(fs) > 1
+    fx_nz, fw_nz = set(), set()  # the family's union: every model of an OCP skips the same zeros
     for i, f in enumerate(fs):
         sfx = str(i) if family else ""
-        pieces = [f, row_major(ca.jacobian(f, x)), row_major(ca.jacobian(f, w)), *cost]
+        Jx, Jw = ca.jacobian(f, x), ca.jacobian(f, w)
+        fx_nz.update(_nonzeros(Jx))
+        fw_nz.update(_nonzeros(Jw))
+        pieces = [f, row_major(Jx), row_major(Jw), *cost]
         fx_sub = ca.Function("fsub", [x, w, r], [f, l])
         xnext, lval = fx_sub(x, wn, r)
         if run_calls is None:
@@ -769,7 +802,7 @@ def build_models(name: str, x: ca.SX, w: ca.SX, r: ca.SX, fs: list[ca.SX], runni
                            nr_terminal=nr_terminal, term_names=tuple(running),
                            terminal_term_names=tuple(terminal), simplex=simplex, library=library,
                            terms_library=terms_library, slots=(d, st, tdiff_slot), offsets=dict(offsets),
-                           n_theta=theta.numel())
+                           n_theta=theta.numel(), jacobian=(tuple(sorted(fx_nz)), tuple(sorted(fw_nz))))
                  for i, (d, st) in enumerate(slots_of))
 
 
@@ -788,7 +821,8 @@ def deferred_model(layout: KnotModel, name: str, build: Callable[[], KnotModel])
             made.append(md)
         return made[0]
 
-    return replace(layout, name=name, library=_Library(name, lambda: model().library.sources),
+    # its jacobian is unknown until it is built: None, so a kernel reading its rows skips nothing
+    return replace(layout, name=name, jacobian=None, library=_Library(name, lambda: model().library.sources),
                    terms_library=_Library(f"{name}_terms", lambda: model().terms_library.sources),
                    slots=(0, 1, 2), offsets=dict(layout.offsets), _maps={}, _lock=threading.Lock())
 
@@ -974,6 +1008,8 @@ class OCPData:
             _owned(v) for v in (ocp.x0, ocp.knot_params, ocp.knot_terminal_params, ocp.lower, ocp.upper))
         self.index = (np.array(ocp.model_index, np.int64) if ocp.models and self.native
                       else np.zeros(T, np.int64))
+        # the structural zeros of f_x and f_w in D, of the models that write it
+        self.fxs, self.fws = jacobian_columns(n, m, (ocp.models or (md,)) if self.native else (md,))
         if self.native:
             self.ctx, self.iw, self.w, self.argv, self.resv = _work_arrays(triples)
             self._alpha = np.zeros(1)

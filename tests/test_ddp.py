@@ -1,5 +1,7 @@
 """DDP core against independent truth: IPOPT on the same discretised problem, brute-force QPs."""
 
+from dataclasses import replace
+
 import casadi as ca
 import numpy as np
 import pytest
@@ -187,19 +189,24 @@ def _riccati(D, DT, n, m, mu):
 @pytest.mark.parametrize("zeros", [0.0, 0.5, 0.9])
 def test_backward_pass_matches_dense_riccati(zeros):
     """On random knot derivatives, dense or with exact zeros in f_x and f_w as in the shipped
-    models (whole rows and columns among them), the backward pass gives the gains and expected
-    improvement of Tassa's recursion written out in numpy."""
+    models (structural ones, the same at every knot and declared to the kernel, and others at
+    some knots only, whole rows and columns among them), the backward pass gives the gains and
+    expected improvement of Tassa's recursion written out in numpy, and the same bits as when
+    no zero is declared."""
+    from types import SimpleNamespace
+
     from chddp_opt.ddp import _backward, _dims
-    from chddp_opt.models import kernel_arrays
+    from chddp_opt.models import jacobian_columns, kernel_arrays
 
     n, m, T, mu = 3, 2, 12, 0.5  # the warmed-up unicycle size: no new compile
     rng = np.random.default_rng(int(zeros * 10))
     S = n + n * n + n * m + 1 + n + m + n * n + m * n + m * m
     D = rng.normal(size=(T, S))
     o = np.cumsum([n, n * n, n * m + 1, n, m, n * n, m * n, m * m])
+    structural = rng.random(n * n + n * m) < zeros
     for t in range(T):
         f = D[t, o[0]:o[1] + n * m]
-        f[rng.random(f.size) < zeros] = 0.0
+        f[structural | (rng.random(f.size) < zeros / 2)] = 0.0
         if t % 3 == 0:
             D[t, o[0] + n * (t % n):o[0] + n * (t % n + 1)] = 0.0  # a row of f_x
             D[t, o[1] + (t % m):o[1] + n * m:m] = 0.0  # a column of f_w
@@ -208,15 +215,51 @@ def test_backward_pass_matches_dense_riccati(zeros):
         D[t, o[6]:o[7]] = (B @ B.T + np.eye(m)).ravel()
     C = rng.normal(size=(n, n))
     DT = np.concatenate([[0.0], rng.normal(size=n), (C @ C.T).ravel()])
-    k, K, free = np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_)
-    big = np.full((T, m), 1e9)
-    code, dV1, dV2, _ = _backward(*kernel_arrays(), np.zeros((T + 1, n)), np.zeros((T, m)), np.zeros((T, 0)),
-                                  np.zeros(0), D, DT, False, mu, -big, big, np.zeros(m), k, K, free, 50,
-                                  *_dims(n, m))
+    declared = SimpleNamespace(jacobian=(tuple(np.flatnonzero(~structural[:n * n])),
+                                         tuple(np.flatnonzero(~structural[n * n:]))))
+    out = []
+    for pattern in (jacobian_columns(n, m), jacobian_columns(n, m, [declared])):
+        k, K, free = np.zeros((T, m)), np.zeros((T, m, n)), np.zeros((T, m), np.bool_)
+        big = np.full((T, m), 1e9)
+        code, dV1, dV2, _ = _backward(*kernel_arrays(), np.zeros((T + 1, n)), np.zeros((T, m)), np.zeros((T, 0)),
+                                      np.zeros(0), D, DT, *pattern, False, mu, -big, big, np.zeros(m),
+                                      k, K, free, 50, *_dims(n, m))
+        assert code == QP_OK and free.all()
+        out.append((k, K, dV1, dV2))
     k_ref, K_ref, dV1_ref, dV2_ref = _riccati(D, DT, n, m, mu)
-    assert code == QP_OK and free.all()
+    k, K, dV1, dV2 = out[0]
     assert np.allclose(k, k_ref, rtol=1e-9, atol=1e-12) and np.allclose(K, K_ref, rtol=1e-9, atol=1e-12)
     assert dV1 == pytest.approx(dV1_ref, rel=1e-9) and dV2 == pytest.approx(dV2_ref, rel=1e-9)
+    assert all(np.array_equal(a, b) for a, b in zip(out[0], out[1]))
+    if zeros:
+        assert structural.any() and len(jacobian_columns(n, m, [declared])[0]) < n + 1 + n * n
+
+
+def test_jacobian_columns_are_the_union_of_a_family():
+    """build_models records where f_x and f_w can be nonzero, the union over its models (one
+    per mode, as stage 2's), and an OCP's kernels get those columns (every entry for a model
+    whose jacobian is not known)."""
+    from chddp_opt.models import build_models, jacobian_columns
+
+    x, u, r = ca.SX.sym("x", 3), ca.SX.sym("u", 2), ca.SX.sym("r", 0)
+    fs = [ca.vertcat(x[0] + u[0], x[1], x[2] * x[0]), ca.vertcat(x[0], x[1] + u[1] * x[2], x[2])]
+    family = build_models("pattern_probe", x, u, r, fs, {"u": ca.sumsqr(u)}, ca.SX.sym("rT", 0), {})
+    fx = np.zeros((3, 3), bool)
+    fx[[0, 1, 2, 2, 1], [0, 1, 2, 0, 2]] = True  # union of the two modes' d f / d x
+    fw = np.zeros((3, 2), bool)
+    fw[[0, 1], [0, 1]] = True
+    assert all(md.jacobian == (tuple(np.flatnonzero(fx)), tuple(np.flatnonzero(fw))) for md in family)
+    fxs, fws = jacobian_columns(3, 2, family)
+    for cols, mask in ((fxs, fx), (fws, fw)):
+        c = mask.shape[1]
+        ptr, rows = cols[:c + 1], cols[c + 1:]
+        assert [list(rows[ptr[j]:ptr[j + 1]]) for j in range(c)] == [list(np.flatnonzero(mask[:, j])) for j in range(c)]
+    ocp = OCP(family[0], np.zeros(3), np.zeros((4, 0)), np.zeros(0), -np.ones((4, 2)), np.ones((4, 2)),
+              models=family, model_index=np.array([0, 1, 0, 1]))
+    data = ocp.create_data()
+    assert np.array_equal(data.fxs, fxs) and np.array_equal(data.fws, fws)
+    dense = jacobian_columns(3, 2, [family[0], replace(family[1], jacobian=None)])
+    assert np.array_equal(dense[0], jacobian_columns(3, 2)[0]) and len(dense[0]) == 4 + 9
 
 
 def test_gains_are_computed_on_the_returned_trajectory():
