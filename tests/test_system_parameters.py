@@ -69,7 +69,7 @@ def test_a_solve_of_another_box_and_step_compiles_nothing_and_equals_a_fresh_bui
     np.testing.assert_array_equal(shared.modes, fresh.modes)
 
 
-def test_symbols_and_values_are_checked():
+def test_symbols_and_values_are_checked(capfd):
     x, u, k = ca.SX.sym("x", 2), ca.SX.sym("u", 1), ca.SX.sym("k", 2)
     with pytest.raises(ValueError, match="symbols, values: need SX symbols and one finite value each"):
         HybridSystem("p", x, u, [x + k[0] * u], [-1.0], [1.0], pose=(0, 1, None), symbols=k, values=[1.0])
@@ -86,6 +86,7 @@ def test_symbols_and_values_are_checked():
                      values=[1.0, 2.0])
     with pytest.raises(ValueError, match="symbols: must be new symbols, each once"):
         HybridSystem("p", x, u, [x + u], [-1.0], [1.0], pose=(0, 1, None), symbols=x[0], values=[1.0])
+    assert capfd.readouterr().err == ""  # the one-line error alone: no CasADi warning before it
     with pytest.raises(ValueError, match="mode 0: its dynamics use symbols other than"):
         HybridSystem("p", x, u, [x + k[0] * u], [-1.0], [1.0], pose=(0, 1, None))
     s = HybridSystem("p", x, u, [ca.vertcat(k[0] * u, k[1] * u)], [-1.0], [1.0], pose=(0, 1, None),

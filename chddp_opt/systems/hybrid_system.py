@@ -122,11 +122,10 @@ class HybridSystem:
         if not sym.is_valid_input() or sym.numel() != vals.size or not np.all(np.isfinite(vals)):
             raise ValueError(f"symbols, values: need SX symbols and one finite value each, got "
                              f"{sym.numel()} symbols and {vals.size} values")
-        try:  # each symbol once, and none of them a state or control entry
-            ca.Function("inputs", [ca.vertcat(state, control, sym)], [ca.SX(0)])
-        except RuntimeError:
+        inputs = ca.vertcat(state, control, sym)  # each symbol once, none a state or control entry
+        if not inputs.is_valid_input() or len(ca.symvar(inputs)) != inputs.numel():
             raise ValueError("symbols: must be new symbols, each once (not entries of the state or the "
-                             "control)") from None
+                             "control)")
         # the control cost's centre and scale per entry (the objective's, see chddp_opt.objective):
         # the box all modes share; c = clip(0, lo, hi), s = max(hi - c, c - lo), both continuous
         # in the bounds; c = 0, s = 1 on an entry with an infinite (or empty) box
