@@ -6,9 +6,15 @@ system C compiler into a shared library named by a hash of the functions, and lo
 (``Function.map``) happens on the loaded function, so one library serves every horizon length.
 :func:`compile_functions` puts several functions (a knot model's derivatives, rollout step and
 terminal derivatives) in one library: one compiler run per model, and subfunctions they share
-(a cost term called by several of them) are emitted once. Libraries are built at ``-O1``
-(:data:`OPT_FLAGS`): as fast as ``-O2`` at run time on this generated code, and it compiles
-30-50 % faster (SPEC 8). ``-fno-semantic-interposition`` lets the compiler inline the small
+(a cost term called by several of them) are emitted once. Libraries are built at ``-O3``
+(:data:`OPT_FLAGS`). ``-O1`` compiles 1.7x faster (SPEC 8 measured it as fast as ``-O2`` when
+CasADi's virtual machine called the functions); since the kernels call them knot by knot and
+``make install`` builds the shipped systems' libraries, ``-O3`` with ``-fno-math-errno`` (sqrt
+inlined: the same correctly rounded result, errno unused) gives warm solves of the 9 shipped
+problems 0.91-0.98x the time (median 0.95) with the same bits on 81 problems, for 13.4 s
+instead of 7.6 s of install and 1.75x the compile time of a user's own system at its first
+solve. No ``-march``: the host's FMA contraction would change the bits (and the libraries
+would not run elsewhere). ``-fno-semantic-interposition`` lets the compiler inline the small
 helpers CasADi emits as exported functions (``casadi_sq``, ``casadi_fmax``), which were
 otherwise called through the PLT: 147 such calls in box pushing's stage-2 library, 5 % of the
 samples of a T = 1600 solve; a T = 1600 solve on one thread takes 0.87-0.90x the time, with
@@ -62,7 +68,7 @@ STALE_BUILD_SECONDS = 3600.0
 COMPILE_TIMEOUT = 600.0
 _BUILD_PREFIX = "tmp-build-"
 #: optimisation flags of every build (``CHDDP_CFLAGS``, space separated, replaces them)
-OPT_FLAGS: tuple[str, ...] = ("-O1", "-fno-semantic-interposition")
+OPT_FLAGS: tuple[str, ...] = ("-O3", "-fno-math-errno", "-fno-semantic-interposition")
 
 _loaded: dict[str, list[ca.Function]] = {}
 _paths: dict[int, tuple[ca.Function, str]] = {}  # id(loaded function) -> (it, its library's path)

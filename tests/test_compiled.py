@@ -450,9 +450,9 @@ def test_the_default_flags_compute_what_plain_o1_computes_to_the_bit(fresh, monk
 
 
 def test_build_flags_come_from_the_environment(fresh, monkeypatch, tmp_path):
-    """-O1 -fno-semantic-interposition by default (SPEC 8: -O1 as fast as -O2 on this code,
-    30-50 % faster to compile); CHDDP_CFLAGS replaces them, and a library built with other flags
-    is another library (the same function is built again, not taken from the cache)."""
+    """compiled.OPT_FLAGS by default (-O3 -fno-math-errno -fno-semantic-interposition);
+    CHDDP_CFLAGS replaces them, and a library built with other flags is another library (the
+    same function is built again, not taken from the cache)."""
     seen = tmp_path / "args"
     real = shutil.which("gcc") or shutil.which("cc")
     if real is None:
@@ -462,7 +462,8 @@ def test_build_flags_come_from_the_environment(fresh, monkeypatch, tmp_path):
     monkeypatch.setenv("CHDDP_CFLAGS", "-O0 -g0")
     g = compiled.compile_function(_probe_function("flags"))
     first, second = seen.read_text().splitlines()
-    assert first.split()[:2] == ["-O1", "-fno-semantic-interposition"] and "-O2" not in first
+    assert first.split()[:3] == ["-O3", "-fno-math-errno", "-fno-semantic-interposition"]
+    assert "-march=native" not in first and "-ffast-math" not in first
     assert second.split()[:2] == ["-O0", "-g0"]
     assert len(list(compiled.cache_dir().glob("flags_*.so"))) == 2
     _assert_computes(g, _probe_function("flags"))
