@@ -358,3 +358,28 @@ def test_kernels_load_without_importing_scipy_linalg_and_numba_blas_still_works(
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
                          env={**os.environ, "CHDDP_KERNELS": "jit"})
     assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr[-2000:]
+
+
+@pytest.mark.parametrize("name", available_systems())
+def test_declared_jacobian_zeros_are_zero_in_every_derivative_row(name):
+    """The backward pass skips the f_x and f_w entries outside ``KnotModel.jacobian``: for stage
+    1's model and stage 2's per-mode family of every shipped system, those entries are exactly 0
+    in the derivative rows at random points, and box pushing's stage 1 declares few nonzeros."""
+    from chddp_opt.stage1 import Stage1Options, relaxed_model
+
+    system = make_system(name)
+    rng = np.random.default_rng(3)
+    for md in (relaxed_model(system, Stage1Options()), *[stage2_model(system, faces=8, mode=a)
+                                                         for a in range(system.n_modes)]):
+        n, m, o = md.n, md.m, md.offsets
+        fx_nz, fw_nz = md.jacobian
+        off_x = np.setdiff1d(np.arange(n * n), fx_nz)
+        off_w = np.setdiff1d(np.arange(n * m), fw_nz)
+        for _ in range(20):
+            x, w = rng.normal(size=n), rng.uniform(0.05, 1.0, size=m)
+            r = md.knot_params(rng.uniform(0.1, 1.0, size=md.nr))
+            row = np.asarray(md.diff(x, w, r)).ravel()
+            assert np.all(row[o["fx"] + off_x] == 0.0) and np.all(row[o["fw"] + off_w] == 0.0)
+    if name == "box_pushing":
+        md = relaxed_model(system, Stage1Options())
+        assert (len(md.jacobian[0]), len(md.jacobian[1])) == (5, 22)
