@@ -25,9 +25,10 @@ $(VENV)/.warm: $(VENV)/.installed chddp_opt/ddp.py chddp_opt/models.py chddp_opt
 # footprint) at run time, so after this the first solve of a problem of these systems compiles
 # nothing, whatever those values (another structure, e.g. another number of gears, or a user's own
 # system compiles on its first solve); redone when the model code changes (after the kernels: both
-# write caches)
+# write caches). Then the libraries no process has loaded for 30 days go (compiled.sweep_unused)
 $(VENV)/.models: $(VENV)/.installed chddp_opt/models.py chddp_opt/compiled.py chddp_opt/costs.py chddp_opt/objective.py chddp_opt/stage1.py chddp_opt/stage2.py chddp_opt/bench.py $(wildcard chddp_opt/systems/*.py) $(wildcard problems/*.yaml) | $(VENV)/.warm
-	$(PY) -c "from chddp_opt import bench; print('compiled models (s per system):', bench.install_models())"
+	$(PY) -c "from chddp_opt import bench, compiled; print('compiled models (s per system):', bench.install_models()); \
+		print('compiled libraries unused for', compiled.UNUSED_DAYS, 'days, removed:', len(compiled.sweep_unused()))"
 	touch $@
 
 # the package's bytecode, written here: a shell with PYTHONDONTWRITEBYTECODE set (as this

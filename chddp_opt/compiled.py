@@ -60,12 +60,14 @@ import numpy as np
 from .threads import on_caller
 
 __all__ = ["compile_function", "compile_functions", "library_of", "cache_dir", "writable_folder",
-           "CompiledCodeWarning", "STALE_BUILD_SECONDS", "OPT_FLAGS"]
+           "CompiledCodeWarning", "STALE_BUILD_SECONDS", "OPT_FLAGS", "UNUSED_DAYS", "sweep_unused"]
 
 #: build folders in the cache older than this (seconds) belong to a dead process and are removed
 STALE_BUILD_SECONDS = 3600.0
 #: a compiler taking longer than this (seconds) on one function counts as failed
 COMPILE_TIMEOUT = 600.0
+#: ``make install`` removes the libraries no process has loaded for this many days (sweep_unused)
+UNUSED_DAYS = 30.0
 _BUILD_PREFIX = "tmp-build-"
 #: optimisation flags of every build (``CHDDP_CFLAGS``, space separated, replaces them)
 OPT_FLAGS: tuple[str, ...] = ("-O3", "-fno-math-errno", "-fno-semantic-interposition")
@@ -250,6 +252,51 @@ def _sweep(folder: Path) -> None:
             pass
 
 
+def _mark_used(lib: Path) -> None:
+    """The checksum file's time becomes the library's last use (what :func:`sweep_unused`
+    reads); nothing happens in a read-only cache."""
+    try:
+        os.utime(_sidecar(lib))
+    except OSError:
+        pass
+
+
+def sweep_unused(days: float = UNUSED_DAYS) -> list[str]:
+    """Remove the compiled libraries (with their checksum files) that no process has loaded or
+    built for ``days`` days: in the cache folder and in those of other CasADi versions
+    (``casadi-*`` beside it), whose libraries this version never loads. Earlier releases'
+    libraries, or those of other flags, would otherwise stay forever (every edit of a model
+    or of the flags names a new library). A library loaded by this process stays. Returns
+    the names removed; ``make install`` runs it."""
+    home = cache_dir()
+    now = time.time()
+    in_use = {Path(path).name for _, path in _paths.values()}
+    removed = []
+    folders = [home] + sorted(p for p in home.parent.glob("casadi-*") if p != home)
+    for folder in folders:
+        try:
+            libs = [p for p in folder.iterdir() if p.suffix in (".so", ".dylib", ".dll")]
+        except OSError:
+            continue
+        for lib in libs:
+            side = _sidecar(lib)
+            try:
+                last = (side if side.exists() else lib).stat().st_mtime
+                if now - last < days * 86400.0 or (folder == home and lib.name in in_use):
+                    continue
+                lib.unlink()
+                side.unlink(missing_ok=True)
+                removed.append(lib.name)
+            except OSError:
+                continue
+        if folder != home:
+            try:
+                folder.rmdir()  # only when nothing is left in it
+            except OSError:
+                pass
+    return removed
+
+
 def _flags() -> list[str]:
     env = os.environ.get("CHDDP_CFLAGS")
     return env.split() if env else list(OPT_FLAGS)
@@ -342,6 +389,7 @@ def compile_functions(fs: Sequence[ca.Function], name: str | None = None) -> lis
     if lib.exists():
         gs = _load(lib, fs) if _intact(lib) else None
         if gs is not None:
+            _mark_used(lib)
             _loaded[key] = gs
             return list(gs)
         _warn_once("damaged", f"chddp_opt: damaged compiled library {lib.name} in {home}; rebuilding it")

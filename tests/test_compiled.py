@@ -467,3 +467,35 @@ def test_build_flags_come_from_the_environment(fresh, monkeypatch, tmp_path):
     assert second.split()[:2] == ["-O0", "-g0"]
     assert len(list(compiled.cache_dir().glob("flags_*.so"))) == 2
     _assert_computes(g, _probe_function("flags"))
+
+
+def test_sweep_unused_removes_what_no_process_loaded_for_a_while(fresh, monkeypatch):
+    """make install's sweep: a library whose checksum file is older than UNUSED_DAYS goes with
+    it (here and in another CasADi version's folder, which goes too once empty); one built or
+    loaded since stays, and loading an old library from the cache marks it used again."""
+    if shutil.which("gcc") is None and shutil.which("cc") is None:
+        pytest.skip("needs a real C compiler")
+    f = compiled.compile_function(_probe_function("kept"))
+    home = compiled.cache_dir()
+    lib = home / Path(compiled.library_of(f)).name  # (a fresh build is loaded from its build folder)
+    old = time.time() - (compiled.UNUSED_DAYS + 1) * 86400.0
+    stale = home / "stale_0123456789abcdef0123.so"
+    stale.write_bytes(b"\x7fELF")
+    (home / (stale.name + ".sha256")).write_text("x\n")
+    other = home.parent / "casadi-0.0.0"
+    other.mkdir()
+    (other / "gone_0123456789abcdef0123.so").write_bytes(b"\x7fELF")
+    for p in (stale, home / (stale.name + ".sha256"), other / "gone_0123456789abcdef0123.so",
+              lib, lib.with_name(lib.name + ".sha256")):
+        os.utime(p, (old, old))
+    # a new process loads the old library from the cache: its checksum file is touched
+    monkeypatch.setattr(compiled, "_loaded", {})
+    monkeypatch.setattr(compiled, "_paths", {})
+    g = compiled.compile_function(_probe_function("kept"))
+    assert compiled.library_of(g) == str(lib)
+    monkeypatch.setattr(compiled, "_paths", {})  # not protected by being loaded here
+    removed = compiled.sweep_unused()
+    assert sorted(removed) == ["gone_0123456789abcdef0123.so", stale.name]
+    assert lib.exists() and not stale.exists() and not (home / (stale.name + ".sha256")).exists()
+    assert not other.exists()
+    assert compiled.sweep_unused() == []
