@@ -160,6 +160,11 @@ class Environment:
         they answer (its issue 825), and shapely releases the GIL, so threads must not share one."""
         key = ("prepared union", float(radius), threading.get_ident())
         if key not in self._cache:
+            # the copies of threads that have ended go (every solve starts new worker threads)
+            live = {t.ident for t in threading.enumerate()}
+            for k in list(self._cache):
+                if isinstance(k, tuple) and k[0] == "prepared union" and k[2] not in live:
+                    self._cache.pop(k, None)
             union = shapely.from_wkb(shapely.to_wkb(self.obstacle_union(radius)))  # an exact copy
             shapely.prepare(union)
             self._cache[key] = union

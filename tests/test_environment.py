@@ -244,6 +244,8 @@ def test_prepared_union_is_each_threads_own_exact_copy():
         t.join()
     grab("main")
     assert len({id(g) for g in got.values()}) == 3 and env.prepared_union(0.25) is got["main"]
+    copies = [k for k in env._cache if isinstance(k, tuple) and k[0] == "prepared union"]
+    assert copies == [("prepared union", 0.25, threading.get_ident())]  # the ended threads' went
     union = env.obstacle_union(0.25)
     assert not shapely.is_prepared(union) and all(shapely.is_prepared(g) for g in got.values())
     assert all(shapely.to_wkb(g) == shapely.to_wkb(union) for g in got.values())
