@@ -285,6 +285,25 @@ def _interior_newton(H, g, lo, hi, Qux, d, K, free, L, y, no_eq, nshape, mshape)
     return True
 
 
+@kernel(cache=True, nogil=True, inline="always")
+def _times_sparse(V, row, off, cols, out, nshape, cshape):
+    """out (n, C) = V (n, n) F, F (n, C) row-major at row[off:], over F's declared nonzeros
+    only: column c's rows cols[C + 1 + p], p in [cols[c], cols[c + 1]), ascending
+    (:func:`chddp_opt.models.jacobian_columns`). Each entry's sum is taken in the dense order
+    and the skipped terms are exactly 0, so it is the dense product's bits; the inner loop
+    keeps its compile-time length n."""
+    n, C = len(nshape), len(cshape)
+    for i in range(n):
+        for c in range(C):
+            out[i, c] = 0.0
+    for c in range(C):
+        for p in range(cols[c], cols[c + 1]):
+            q = cols[C + 1 + p]
+            f = row[off + q * C + c]
+            for i in range(n):
+                out[i, c] += V[i, q] * f
+
+
 @kernel(sizes=("nshape", "mshape"), cache=True, nogil=True)
 def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, fxs, fws, recompute, mu, lower, upper,
               a, k, K, free, qp_iter, nshape, mshape):
@@ -350,28 +369,13 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, fxs, fws
         if native:
             knot_diff(ctx, index, iw, w, argv, resv, xs, ws, params, D, t)
         row = D[t]
-        # column c of f_x (f_w) can be nonzero in rows fxs[n + 1 + p] (fws[m + 1 + p]),
-        # p in [fxs[c], fxs[c + 1]), ascending. Each product is accumulated entry by entry over
-        # those rows only (each entry's sum in the dense order), the inner loop over a whole
-        # row or column of compile-time length
+        # the products over f_x's and f_w's declared nonzeros (see _times_sparse), each sum in
+        # the dense order; Qxx, Qux, Quu likewise accumulate over the rows of f_x's or f_w's column
+        _times_sparse(Vxx, row, o_fx, fxs, VF, nshape, nshape)
+        _times_sparse(Vxx, row, o_fw, fws, VW, nshape, mshape)
         for i in range(n):
             for j in range(n):
-                VF[i, j] = 0.0
                 Qxx[i, j] = row[o_lxx + i * n + j]
-            for j in range(m):
-                VW[i, j] = 0.0
-        for c in range(n):
-            for p in range(fxs[c], fxs[c + 1]):
-                q = fxs[n + 1 + p]
-                f = row[o_fx + q * n + c]
-                for i in range(n):
-                    VF[i, c] += Vxx[i, q] * f
-        for c in range(m):
-            for p in range(fws[c], fws[c + 1]):
-                q = fws[m + 1 + p]
-                f = row[o_fw + q * m + c]
-                for i in range(n):
-                    VW[i, c] += Vxx[i, q] * f
         for i in range(n):
             s = row[o_lx + i]
             for p in range(fxs[i], fxs[i + 1]):
