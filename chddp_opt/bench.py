@@ -699,6 +699,75 @@ def random_problems(systems=None, seeds: dict | None = None) -> list[dict]:
     return rows
 
 
+class _Work:
+    """A DDP callback counting iterations and line-search trials (IterationInfo.trials)."""
+
+    def __init__(self):
+        self.iterations = self.trials = 0
+
+    def __call__(self, info) -> None:
+        self.iterations += 1
+        self.trials += info.trials
+
+
+def study_problems() -> list[tuple[str, object]]:
+    """The 81 problems the option studies run on: the shipped ones and ``random_problem`` seeds
+    0-23 of box_pushing, dubins_gears and hybrid_integrator, as (name, Problem)."""
+    from .problem import load_problem, random_problem
+
+    out = [(os.path.basename(p)[:-5], load_problem(p)) for p in shipped_problems()]
+    return out + [(f"{s}:{k}", random_problem(k, s)) for s in ("box_pushing", "dubins_gears", "hybrid_integrator")
+                  for k in range(24)]
+
+
+def option_study(variants: dict, problems=None, cache_dir: str | None = None) -> list[dict]:
+    """Plans and work of pipeline option variants against the defaults, problem by problem.
+
+    variants: name -> SolveOptions (their ``workers`` and ``cache_dir`` are replaced). Each
+    problem (default :func:`study_problems`; or (name, Problem) pairs) is solved on one thread
+    with ``SolveOptions()`` (variant "default") and with each variant. One row per (problem,
+    variant): cost, mode switches, success, ``same_plan`` (states and modes the default's, bit
+    for bit), ``cost_change`` (relative to the default's cost), the DDP iterations and
+    line-search trials of stage 1 and of stage 2 over the whole solve (every portfolio run,
+    restoration and merge trial), and seconds (the default's include computing the IRIS regions,
+    which the variants find cached). Work is counted, not timed, so what a variant
+    saves can be read on a busy machine; time it side by side (:func:`pipeline`) before
+    trusting seconds. cache_dir: the IRIS cache (None: a temporary one, filled by the defaults'
+    solves)."""
+    import tempfile
+    from dataclasses import replace
+
+    from .pipeline import SolveOptions, solve
+
+    problems = study_problems() if problems is None else problems
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        cache = cache_dir or tmp
+        runs = {"default": SolveOptions(), **variants}
+        for name, problem in problems:
+            ref = None
+            for label, opts in runs.items():
+                w1, w2 = _Work(), _Work()
+                s1, s2 = opts.stage1, opts.stage2
+                opts = replace(opts, workers=1, cache_dir=cache,
+                               stage1=replace(s1, ddp=replace(s1.ddp, callbacks=s1.ddp.callbacks + (w1,))),
+                               stage2=replace(s2, ddp=replace(s2.ddp, callbacks=s2.ddp.callbacks + (w2,))))
+                t = time.perf_counter()
+                r = solve(problem, opts)
+                seconds = time.perf_counter() - t
+                if ref is None:
+                    ref = r
+                same = r.xs.shape == ref.xs.shape and bool(np.array_equal(r.xs, ref.xs)
+                                                             and np.array_equal(r.modes, ref.modes))
+                rows.append(dict(problem=name, variant=label, cost=r.cost, switches=r.mode_switches,
+                                 success=r.success, same_plan=same,
+                                 cost_change=float(r.cost / ref.cost - 1) if np.isfinite(ref.cost) else float("nan"),
+                                 stage1_iterations=w1.iterations, stage1_trials=w1.trials,
+                                 stage2_iterations=w2.iterations, stage2_trials=w2.trials,
+                                 seconds=round(seconds, 3)))
+    return rows
+
+
 def pruning_study(problems=None) -> dict:
     """Stage-2 pruning (``SolveOptions.prune_ratio``) checked: each problem (default: the shipped
     ones, ``random_problem`` seeds 0-11 of box_pushing, dubins_gears and hybrid_integrator, and

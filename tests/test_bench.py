@@ -185,6 +185,30 @@ def test_pruning_study_finds_the_same_plan_and_the_ratio_that_makes_pruning_safe
     assert len(out["ratios"]) >= 3 and min(out["ratios"]) > 0.5
 
 
+def test_option_study_counts_the_work_a_variant_saves_and_sees_its_plan_move():
+    """dubins_parking: the defaults again give the same plan and the same counts; two barrier
+    runs at most (instead of 8) give fewer stage-2 iterations and trials, and a plan that moved
+    (its cost change is what the rows' costs say)."""
+    from dataclasses import replace
+
+    from chddp_opt.pipeline import SolveOptions
+    from chddp_opt.problem import load_problem
+
+    path = next(p for p in bench.shipped_problems() if p.endswith("dubins_parking.yaml"))
+    base = SolveOptions()
+    rows = bench.option_study({"again": base, "two runs": replace(base, stage2=replace(base.stage2, max_outer=2))},
+                              [("dubins_parking", load_problem(path))])
+    default, again, short = rows
+    assert [r["variant"] for r in rows] == ["default", "again", "two runs"]
+    assert default["same_plan"] and again["same_plan"] and again["cost_change"] == 0.0
+    keys = ("stage1_iterations", "stage1_trials", "stage2_iterations", "stage2_trials")
+    assert all(again[k] == default[k] > 0 for k in keys)
+    assert default["stage1_trials"] >= default["stage1_iterations"]
+    assert short["stage2_iterations"] < default["stage2_iterations"] and short["stage2_trials"] < default["stage2_trials"]
+    assert not short["same_plan"]
+    assert short["cost_change"] == pytest.approx(short["cost"] / default["cost"] - 1)
+
+
 def test_a_warm_up_in_processes_leaves_every_size_in_the_cache(tmp_path):
     """``warm_up(processes=2)`` compiles the sizes in two child processes at once, which leave
     them in numba's cache: the process's own pass then only loads them (cache hits, no misses)
