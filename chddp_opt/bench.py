@@ -699,25 +699,14 @@ def random_problems(systems=None, seeds: dict | None = None) -> list[dict]:
     return rows
 
 
-class _Work:
-    """A DDP callback counting iterations and line-search trials (IterationInfo.trials)."""
-
-    def __init__(self):
-        self.iterations = self.trials = 0
-
-    def __call__(self, info) -> None:
-        self.iterations += 1
-        self.trials += info.trials
-
-
-def study_problems() -> list[tuple[str, object]]:
-    """The 81 problems the option studies run on: the shipped ones and ``random_problem`` seeds
-    0-23 of box_pushing, dubins_gears and hybrid_integrator, as (name, Problem)."""
+def study_problems(seeds: int = 24) -> list[tuple[str, object]]:
+    """The problems the studies run on, as (name, Problem): the shipped ones and ``random_problem``
+    seeds 0 to seeds-1 of box_pushing, dubins_gears and hybrid_integrator (81 with 24)."""
     from .problem import load_problem, random_problem
 
     out = [(os.path.basename(p)[:-5], load_problem(p)) for p in shipped_problems()]
     return out + [(f"{s}:{k}", random_problem(k, s)) for s in ("box_pushing", "dubins_gears", "hybrid_integrator")
-                  for k in range(24)]
+                  for k in range(seeds)]
 
 
 def option_study(variants: dict, problems=None, cache_dir: str | None = None) -> list[dict]:
@@ -737,6 +726,7 @@ def option_study(variants: dict, problems=None, cache_dir: str | None = None) ->
     import tempfile
     from dataclasses import replace
 
+    from .ddp import HistoryCallback
     from .pipeline import SolveOptions, solve
 
     problems = study_problems() if problems is None else problems
@@ -747,7 +737,7 @@ def option_study(variants: dict, problems=None, cache_dir: str | None = None) ->
         for name, problem in problems:
             ref = None
             for label, opts in runs.items():
-                w1, w2 = _Work(), _Work()
+                w1, w2 = HistoryCallback(), HistoryCallback()
                 s1, s2 = opts.stage1, opts.stage2
                 opts = replace(opts, workers=1, cache_dir=cache,
                                stage1=replace(s1, ddp=replace(s1.ddp, callbacks=s1.ddp.callbacks + (w1,))),
@@ -762,8 +752,8 @@ def option_study(variants: dict, problems=None, cache_dir: str | None = None) ->
                 rows.append(dict(problem=name, variant=label, cost=r.cost, switches=r.mode_switches,
                                  success=r.success, same_plan=same,
                                  cost_change=float(r.cost / ref.cost - 1) if np.isfinite(ref.cost) else float("nan"),
-                                 stage1_iterations=w1.iterations, stage1_trials=w1.trials,
-                                 stage2_iterations=w2.iterations, stage2_trials=w2.trials,
+                                 stage1_iterations=len(w1.history), stage1_trials=sum(h.trials for h in w1.history),
+                                 stage2_iterations=len(w2.history), stage2_trials=sum(h.trials for h in w2.history),
                                  seconds=round(seconds, 3)))
     return rows
 
@@ -782,14 +772,10 @@ def pruning_study(problems=None) -> dict:
     from . import stage2
     from .evaluation import reaches_goal
     from .pipeline import SolveOptions, solve
-    from .problem import load_problem, random_problem
     from .result import StageStatus
 
     if problems is None:
-        problems = [(os.path.basename(p)[:-5], load_problem(p)) for p in shipped_problems()]
-        problems += [(f"{s}:{k}", random_problem(k, s)) for s in ("box_pushing", "dubins_gears", "hybrid_integrator")
-                     for k in range(12)]
-        problems += [(f"box_easy-T{T}", horizon_problem(T)) for T in (800, 1600)]
+        problems = study_problems(seeds=12) + [(f"box_easy-T{T}", horizon_problem(T)) for T in (800, 1600)]
     real, record = stage2._stage2_steps, []
 
     def spy(system, x0, goal, tol, modes, *args, **kwargs):
