@@ -25,6 +25,7 @@ separating regions are added (:func:`chddp_opt.regions.patch_regions`). Nothing 
 
 from __future__ import annotations
 
+import math
 import time
 from dataclasses import dataclass, field, replace
 
@@ -139,9 +140,44 @@ def _segment_slack(A, b, verts, out):
         out[t] = np.nan if nan else best
 
 
+@kernel(cache=True, nogil=True)
+def _implied_free(A, b, free, xs, fp, ix, iy, ith, radius) -> bool:
+    """Whether every segment t is ``free[t]`` and keeps, at both of its knots, each footprint
+    vertex (fp (k, 2), body frame) at least its rotation sagitta plus 1e-12 inside its region
+    (A (T, F, 2), b (T, F)): the line search's test that makes the exact check unnecessary.
+
+    One pass over the states xs (T+1, n) with the pose at (ix, iy, ith; ith < 0: no
+    orientation), stopping at the first segment that fails: the same products as
+    ``place_footprint``, ``_segment_slack`` and the sagitta in numpy, so the same answer, without
+    their (T+1, k, 2) and (T,) temporaries (a NaN anywhere fails, as there)."""
+    T, F = b.shape
+    k = fp.shape[0]
+    for t in range(T):
+        if not free[t]:
+            return False
+        sag = 0.0
+        if ith >= 0:
+            dth = abs((xs[t + 1, ith] - xs[t, ith] + np.pi) % (2 * np.pi) - np.pi)
+            sag = radius * (1 - math.cos(dth / 2))
+        need = sag + 1e-12
+        for knot in range(t, t + 2):
+            th = xs[knot, ith] if ith >= 0 else 0.0
+            c, s = math.cos(th), math.sin(th)
+            px, py = xs[knot, ix], xs[knot, iy]
+            for j in range(k):
+                x = c * fp[j, 0] - s * fp[j, 1] + px
+                y = s * fp[j, 0] + c * fp[j, 1] + py
+                for f in range(F):
+                    if not b[t, f] - (A[t, f, 0] * x + A[t, f, 1] * y) >= need:
+                        return False
+    return True
+
+
 def warm_up() -> None:
-    """Have stage 2's kernel ready (``make install`` runs it; see :mod:`chddp_opt.kernels`)."""
+    """Have stage 2's kernels ready (``make install`` runs it; see :mod:`chddp_opt.kernels`)."""
     prepare(_segment_slack, np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((2, 1, 2)), np.zeros(1))
+    prepare(_implied_free, np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros(1, bool), np.zeros((2, 3)),
+            np.zeros((1, 2)), 0, 1, 2, 0.0)
 
 
 #: region faces per call of the compiled region terms: a call whose faces are all padding is
@@ -583,12 +619,15 @@ def _stage2_steps(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: n
         dth = np.abs((np.diff(xn[:, ith]) + np.pi) % (2 * np.pi) - np.pi)
         return radius * (1 - np.cos(dth / 2))
 
+    ix, iy = system.pose[:2]
+    body = np.zeros((1, 2)) if system.footprint is None else np.ascontiguousarray(system.footprint, float)
+
     def implied_free(xn: np.ndarray) -> bool:
         """Every segment's footprints lie in a free convex region with slack at least the
         rotation sagitta: then the swept footprint is inside it and the exact check cannot fail
-        (numpy only; the exact check runs where this fails)."""
-        slack = segment_slack(state["A"], state["b"], xn)
-        return bool(np.all(state["free"] & (slack >= sagitta(xn) + 1e-12)))
+        (the exact check runs where this fails)."""
+        return bool(_implied_free(state["A"], state["b"], state["free"], np.ascontiguousarray(xn, float), body,
+                                  ix, iy, -1 if ith is None else ith, radius))
 
     def accept(xn, wn):  # the barrier kept xn in its regions (finite cost); the exact check judges
         if implied_free(xn) or feas.collision_free(xn):
@@ -671,7 +710,7 @@ def _stage2_steps(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: n
         rows, F, regions, free, clear = regions_around(xs)
         ocp = ocp_for(regions, seg, 0.0, mu)
         state.update(A=np.ascontiguousarray(rows[:, :2 * F]).reshape(T, F, 2),  # copied once per run
-                     b=np.ascontiguousarray(rows[:, 2 * F:]), free=free)
+                     b=np.ascontiguousarray(rows[:, 2 * F:]), free=np.ascontiguousarray(free, bool))
         res = solve_ddp(ocp, us, options.ddp, accept=accept)
         iterations += res.iterations
         runs.append(res.status.value)

@@ -502,3 +502,42 @@ def test_stage2_segment_slack_kernel_gives_numpys_bits():
         out = np.empty(T)
         _segment_slack(A, b, verts, out)
         np.testing.assert_array_equal(out, numpy_slack(A, b, verts))
+
+
+def test_stage2_implied_free_kernel_answers_as_the_numpy_test():
+    """The line search's implied-free test as one kernel against its numpy definition (the
+    footprints placed, the least slack per segment, the rotation sagitta), on random regions,
+    free masks and trajectories near the threshold, with and without orientation or footprint
+    (NaN included): the same answer every time, and both answers occur."""
+    from chddp_opt.environment import place_footprint
+    from chddp_opt.stage2 import _implied_free, _segment_slack
+
+    def numpy_test(A, b, free, xs, fp, ix, iy, ith, radius):
+        th = np.zeros(len(xs)) if ith < 0 else xs[:, ith]
+        verts = place_footprint(fp, np.column_stack([xs[:, ix], xs[:, iy], th]))
+        slack = np.empty(len(b))
+        _segment_slack(A, b, np.ascontiguousarray(verts), slack)
+        sag = np.zeros(len(b)) if ith < 0 else \
+            radius * (1 - np.cos(np.abs((np.diff(xs[:, ith]) + np.pi) % (2 * np.pi) - np.pi) / 2))
+        return bool(np.all(free & (slack >= sag + 1e-12)))
+
+    rng = np.random.default_rng(1)
+    seen = set()
+    for trial in range(600):
+        T, F, n = int(rng.integers(1, 30)), int(rng.integers(1, 9)), int(rng.integers(3, 6))
+        point = trial % 4 == 0
+        fp = None if point else rng.normal(size=(int(rng.integers(1, 5)), 2)) * 0.3
+        ix, iy, ith = 0, 1, (-1 if trial % 3 == 0 else 2)
+        radius = 0.0 if fp is None else float(np.max(np.linalg.norm(fp, axis=1)))
+        xs = np.cumsum(rng.normal(size=(T + 1, n)) * 0.05, axis=0)
+        A = rng.normal(size=(T, F, 2))
+        A /= np.linalg.norm(A, axis=2, keepdims=True)
+        b = rng.uniform(0.0, 2.0, size=(T, F)) * 10 ** rng.uniform(-1, 0.5)
+        free = rng.random(T) > (0.02 if trial % 2 else 0.0)
+        if trial % 25 == 0:
+            xs[rng.integers(T + 1), rng.integers(n)] = np.nan
+        body = np.zeros((1, 2)) if fp is None else fp
+        got = _implied_free(A, b, free, xs, body, ix, iy, ith, radius)
+        assert got == numpy_test(A, b, free, xs, fp, ix, iy, ith, radius), trial
+        seen.add(got)
+    assert seen == {True, False}
