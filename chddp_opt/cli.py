@@ -533,6 +533,7 @@ def _solve(args) -> int:
 
 def _bench(args) -> int:
     from . import bench
+    from .problem import ProblemError
 
     if args.which == "speed":
         try:
@@ -558,7 +559,11 @@ def _bench(args) -> int:
     if args.which == "quality":
         from .quality import quality
 
-        rows = quality(args.problems or None)
+        try:
+            rows = quality(args.problems or None)
+        except ProblemError as e:  # a problem file that cannot be read: bad input, not an internal error
+            _err(_one_line(f"chddp: bench quality: {e}"))
+            return EXIT_BAD_INPUT
         if args.json:
             _out(json.dumps(rows))
         else:
@@ -574,7 +579,11 @@ def _bench(args) -> int:
         return _bench_scaling(args, bench)
     if args.which == "command":
         return _bench_command(args, bench)
-    rows = bench.pipeline(args.problems or None, runs=args.runs or 5)
+    try:
+        rows = bench.pipeline(args.problems or None, runs=args.runs or 5)
+    except ProblemError as e:
+        _err(_one_line(f"chddp: bench pipeline: {e}"))
+        return EXIT_BAD_INPUT
     if args.json:
         _out(json.dumps(rows))
     else:

@@ -612,6 +612,14 @@ def test_bench_pipeline_takes_problems_after_options(monkeypatch, capsys):
     assert json.loads(out)[0]["success"] is True
 
 
+def test_bench_of_a_missing_problem_file_is_bad_input(tmp_path, capsys):
+    for which in ("pipeline", "quality"):  # before: "internal error", exit 3
+        rc, out, err = _cli(["bench", which, "--runs", "1", tmp_path / "nope.yaml"] if which == "pipeline"
+                            else ["bench", which, tmp_path / "nope.yaml"], capsys)
+        line = _one_stderr_line(err)
+        assert rc == 2 and out == "" and "nope.yaml: cannot read" in line and "internal" not in line, (which, err)
+
+
 def test_unknown_argument_is_one_line_exit_2(capsys):
     rc, _, err = _cli(["solve", MAZE, "--colour", "red"], capsys)
     assert rc == 2 and "--colour" in _one_stderr_line(err)
