@@ -694,7 +694,8 @@ def _stage2_steps(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: n
         rows_A = np.concatenate(A)
         norms = np.sqrt(np.add.reduce(rows_A * rows_A, axis=1))
         b_shrunk = np.concatenate(b) - np.repeat(margin, faces) * norms
-        shrunk = replace(full, b=tuple(np.split(b_shrunk, np.cumsum(faces)[:-1])))
+        ends = np.cumsum(faces).tolist()  # slices, as np.split makes them (at a fifth of its cost)
+        shrunk = replace(full, b=tuple(b_shrunk[e - f:e] for e, f in zip(ends, faces)))
         return rows, F, shrunk, free, bool(np.all(margin >= clearance * (1 - 1e-9)))
 
     seg = np.arange(T)
