@@ -709,6 +709,27 @@ def study_problems(seeds: int = 24) -> list[tuple[str, object]]:
                   for k in range(seeds)]
 
 
+def plan_fingerprints(problems=None, workers: int = 1, cache_dir: str | None = None) -> dict[str, dict]:
+    """What a release solves, to compare with another release's: per problem (default
+    :func:`study_problems` ``(seeds=4)``; or (name, Problem) pairs) the SHA-1 of the returned
+    states, controls and modes (bytes, so "the same plan" means the same bits), the cost and
+    success, one solve with ``SolveOptions(seed=0, workers=workers)``. Run it from each tree
+    (``python -c "import json; from chddp_opt import bench; print(json.dumps(bench.plan_fingerprints()))"``)
+    and compare the digests. cache_dir: the IRIS cache (None: none)."""
+    import hashlib
+
+    from .pipeline import SolveOptions, solve
+
+    out = {}
+    for name, problem in problems or study_problems(seeds=4):
+        r = solve(problem, SolveOptions(seed=0, workers=workers, cache_dir=cache_dir))
+        digest = hashlib.sha1()
+        for a in (r.xs, r.us, r.modes):
+            digest.update(np.ascontiguousarray(a).tobytes())
+        out[name] = dict(digest=digest.hexdigest(), cost=float(r.cost), success=bool(r.success))
+    return out
+
+
 def option_study(variants: dict, problems=None, cache_dir: str | None = None) -> list[dict]:
     """Plans and work of pipeline option variants against the defaults, problem by problem.
 

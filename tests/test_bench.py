@@ -227,3 +227,18 @@ def test_a_warm_up_in_processes_leaves_every_size_in_the_cache(tmp_path):
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True)
     sizes, stats = json.loads(out.stdout.strip().splitlines()[-1])
     assert sizes == ["3x2", "7x6"] and stats == [[2, 0], [1, 0], [1, 0]]
+
+
+def test_plan_fingerprints_are_the_same_on_any_thread_count_and_tell_plans_apart():
+    """integrator_maze on one and on two threads: the same digest (the pipeline's runs are pure,
+    so the plan is the same to the bit); a problem with another goal: another digest."""
+    from dataclasses import replace
+
+    from chddp_opt.problem import load_problem
+
+    maze = load_problem(next(p for p in bench.shipped_problems() if p.endswith("integrator_maze.yaml")))
+    moved = replace(maze, goal=np.asarray(maze.goal, float) + 0.05)
+    one = bench.plan_fingerprints([("maze", maze), ("moved", moved)], workers=1)
+    two = bench.plan_fingerprints([("maze", maze)], workers=2)
+    assert one["maze"]["success"] and one["maze"] == two["maze"]
+    assert one["moved"]["digest"] != one["maze"]["digest"] and len(one["maze"]["digest"]) == 40
