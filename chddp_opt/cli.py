@@ -533,7 +533,6 @@ def _solve(args) -> int:
 
 def _bench(args) -> int:
     from . import bench
-    from .problem import ProblemError
 
     if args.which == "speed":
         try:
@@ -559,11 +558,7 @@ def _bench(args) -> int:
     if args.which == "quality":
         from .quality import quality
 
-        try:
-            rows = quality(args.problems or None)
-        except ProblemError as e:  # a problem file that cannot be read: bad input, not an internal error
-            _err(_one_line(f"chddp: bench quality: {e}"))
-            return EXIT_BAD_INPUT
+        rows = quality(args.problems or None)
         if args.json:
             _out(json.dumps(rows))
         else:
@@ -579,11 +574,7 @@ def _bench(args) -> int:
         return _bench_scaling(args, bench)
     if args.which == "command":
         return _bench_command(args, bench)
-    try:
-        rows = bench.pipeline(args.problems or None, runs=args.runs or 5)
-    except ProblemError as e:
-        _err(_one_line(f"chddp: bench pipeline: {e}"))
-        return EXIT_BAD_INPUT
+    rows = bench.pipeline(args.problems or None, runs=args.runs or 5)
     if args.json:
         _out(json.dumps(rows))
     else:
@@ -682,6 +673,11 @@ def main(argv: list[str] | None = None) -> int:
             _err("chddp: terminated")
             return EXIT_SIGTERM
         except Exception as e:  # noqa: BLE001 - every crash becomes exit 3 with a log
+            from .problem import ProblemError
+
+            if isinstance(e, ProblemError):  # a problem a command could not read or use: bad input
+                _err(_one_line(f"chddp: {e}"))
+                return EXIT_BAD_INPUT
             if debug:
                 _err("".join(traceback.format_exception(e)).rstrip())
                 _err("chddp: internal error (traceback above)")

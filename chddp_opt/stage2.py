@@ -621,13 +621,14 @@ def _stage2_steps(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: n
 
     ix, iy = system.pose[:2]
     body = np.zeros((1, 2)) if system.footprint is None else np.ascontiguousarray(system.footprint, float)
+    k_ith = -1 if ith is None else ith  # the kernel's "no orientation"
 
     def implied_free(xn: np.ndarray) -> bool:
         """Every segment's footprints lie in a free convex region with slack at least the
         rotation sagitta: then the swept footprint is inside it and the exact check cannot fail
         (the exact check runs where this fails)."""
         return bool(_implied_free(state["A"], state["b"], state["free"], np.ascontiguousarray(xn, float), body,
-                                  ix, iy, -1 if ith is None else ith, radius))
+                                  ix, iy, k_ith, radius))
 
     def accept(xn, wn):  # the barrier kept xn in its regions (finite cost); the exact check judges
         if implied_free(xn) or feas.collision_free(xn):
