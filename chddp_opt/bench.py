@@ -842,6 +842,7 @@ LINE_SEARCHES = {
     "tassa": dict(alpha_start="one", fraction_to_boundary=0.0),
     "adaptive": dict(alpha_start="adaptive", fraction_to_boundary=0.0),
     "boundary": dict(alpha_start="one", fraction_to_boundary=0.995),
+    "boundary x2": dict(alpha_start="one", fraction_to_boundary=2.0),  # stage 2's default
     "adaptive+boundary": dict(alpha_start="adaptive", fraction_to_boundary=0.995),
 }
 

@@ -566,11 +566,14 @@ class DDPOptions:
             ``"adaptive"``: at the largest step not above min(1, 2 x the last accepted step),
             so that a solve whose steps stay small (a barrier near its walls) does not pay a
             rejected rollout for every larger step each iteration.
-        fraction_to_boundary: 0 (off), or tau in (0, 1): where the OCP declares slacks
+        fraction_to_boundary: 0 (off), or tau > 0: where the OCP declares slacks
             (:attr:`~chddp_opt.models.OCP.slack`, kept positive by a barrier in its cost), the
             line search starts at or below tau times the largest step that keeps every slack
-            positive along the first-order (linearised) rollout, the fraction-to-boundary rule
-            of interior-point methods; trials above it would mostly leave the barrier's domain.
+            positive along the first-order (linearised) rollout; trials above it would mostly
+            leave the barrier's domain. tau in (0, 1) is the fraction-to-boundary rule of
+            interior-point methods; tau > 1 also tries steps somewhat beyond the linear
+            prediction, which the closed-loop rollout often keeps inside (stage 2 uses 2: a
+            step the rule skips would rarely have been accepted).
         mu_init, mu_factor, mu_min, mu_max: regularisation ``Quu + mu I`` and its schedule.
         armijo: accept a step when actual / expected decrease exceeds this.
         qp_iter: active-set changes allowed in the per-knot QP (more is a failure, which raises mu).
@@ -606,8 +609,8 @@ class DDPOptions:
             raise ValueError("alphas: need a non-empty sequence of steps in (0, 1]")
         if self.alpha_start not in ALPHA_STARTS:
             raise ValueError(f"alpha_start: must be one of {', '.join(ALPHA_STARTS)}, got {self.alpha_start!r}")
-        if not 0 <= self.fraction_to_boundary < 1:
-            raise ValueError(f"fraction_to_boundary: must be in [0, 1), got {self.fraction_to_boundary}")
+        if not 0 <= self.fraction_to_boundary < np.inf:
+            raise ValueError(f"fraction_to_boundary: must be 0 (off) or a finite tau > 0, got {self.fraction_to_boundary}")
 
 
 @dataclass(frozen=True)
@@ -765,7 +768,8 @@ def _linear_rollout(D, k, K, nshape, mshape, dx):
 
 def _boundary_step(data: OCPData, xs: np.ndarray, k: np.ndarray, K: np.ndarray, tau: float) -> float:
     """tau times the largest step alpha with slack(xs + alpha dx) > 0 to first order (dx: the
-    linearised rollout; the slacks' directional derivatives by a forward difference), or 1.
+    linearised rollout; the slacks' directional derivatives from their ``max_step(xs, dx, tau)``
+    where the slack function has one, else by a forward difference), or 1.
 
     D must hold the derivatives about xs (the backward pass just made them)."""
     ocp = data.ocp
@@ -775,6 +779,9 @@ def _boundary_step(data: OCPData, xs: np.ndarray, k: np.ndarray, K: np.ndarray, 
     size = float(np.max(np.abs(dx))) if dx.size else 0.0
     if not np.isfinite(size) or size == 0.0:
         return 1.0
+    exact = getattr(ocp.slack, "max_step", None)  # the slacks' own first-order bound, if they give one
+    if exact is not None:
+        return exact(xs, dx, tau)
     eps = 1e-7 / size * max(1.0, float(np.max(np.abs(xs))))
     s0 = np.asarray(ocp.slack(xs), float)
     ds = (np.asarray(ocp.slack(xs + eps * dx), float) - s0) / eps

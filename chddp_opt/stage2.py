@@ -50,7 +50,12 @@ class Stage2Options:
     """Stage-2 settings.
 
     Attributes:
-        ddp: options of each DDP run (one per barrier weight).
+        ddp: options of each DDP run (one per barrier weight). Its line search starts at or
+            below twice the step at which the linearised rollout reaches a region face
+            (``fraction_to_boundary`` 2, :class:`~chddp_opt.ddp.DDPOptions`): on the larger
+            shipped box problems that skips 60-73 % of the trials, most of which left the
+            barrier's domain, for 0.92-1.0x the one-thread solve time (README, Known
+            limitations).
         barrier_init, barrier_factor, barrier_min: the barrier weight mu starts at barrier_init
             and is multiplied by barrier_factor (in (0, 1)) after each DDP run down to barrier_min.
         max_outer: DDP runs at most (regions rebuilt and mu lowered between runs).
@@ -80,7 +85,8 @@ class Stage2Options:
             regions is used (a region with more faces keeps those nearest its centre).
     """
 
-    ddp: DDPOptions = field(default_factory=lambda: DDPOptions(max_iter=100, tol_cost=1e-7))
+    ddp: DDPOptions = field(default_factory=lambda: DDPOptions(max_iter=100, tol_cost=1e-7,
+                                                               fraction_to_boundary=2.0))
     barrier_init: float = 1e-2
     barrier_factor: float = 0.1
     barrier_min: float = 1e-6
@@ -178,6 +184,8 @@ def warm_up() -> None:
     prepare(_segment_slack, np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros((2, 1, 2)), np.zeros(1))
     prepare(_implied_free, np.zeros((1, 1, 2)), np.zeros((1, 1)), np.zeros(1, bool), np.zeros((2, 3)),
             np.zeros((1, 2)), 0, 1, 2, 0.0)
+    prepare(_max_step, np.zeros(1, np.int64), np.zeros((1, 2)), np.zeros(1), np.zeros((1, 2)), np.zeros((2, 3)),
+            np.zeros((2, 3)), 0, 1, 2, 0.995)
 
 
 #: region faces per call of the compiled region terms: a call whose faces are all padding is
@@ -312,23 +320,63 @@ def _region_calls(system: HybridSystem, par: ca.SX, blocks: list[int], faces: in
     return CallTerm(g, tuple(qs), tuple(active), gd, shared=ca.vertcat(*body) if body else ca.SX(0, 1))
 
 
-def _region_slack(system: HybridSystem, rows1: np.ndarray, rows2: np.ndarray, faces: int):
-    """slack(xs) -> (N, k): b - A v of every footprint vertex v at knot t against the real
+@kernel(cache=True, nogil=True)
+def _max_step(knot, A, b, fp, xs, dx, ix, iy, ith, tau) -> float:
+    """tau times the largest alpha for which every slack b_r - a_r.v_j(xs[knot_r] + alpha
+    dx[knot_r]) stays positive to first order, or 1 (the least of the two): face r (A (N, 2),
+    b (N,)) of knot knot_r's regions, footprint vertex v_j = p + R(theta) c_j (fp (k, 2), body
+    frame; ith < 0: no orientation). The rate of a slack is exact: d v_j / d alpha =
+    dp + dtheta perp(R c_j). Slacks already at or below 0 and growing slacks do not bound it."""
+    k = fp.shape[0]
+    v = np.empty((k, 4))  # the current knot's vertices and their rates (x, y, dx, dy)
+    limit, last = np.inf, -1
+    for r in range(knot.shape[0]):  # knot is ascending: each knot's vertices are placed once
+        t = knot[r]
+        if t != last:
+            last = t
+            th, dth = (xs[t, ith], dx[t, ith]) if ith >= 0 else (0.0, 0.0)
+            c, s = math.cos(th), math.sin(th)
+            for j in range(k):
+                ddx = c * fp[j, 0] - s * fp[j, 1]
+                ddy = s * fp[j, 0] + c * fp[j, 1]
+                v[j, 0], v[j, 1] = xs[t, ix] + ddx, xs[t, iy] + ddy
+                v[j, 2], v[j, 3] = dx[t, ix] - dth * ddy, dx[t, iy] + dth * ddx
+        ax, ay, br = A[r, 0], A[r, 1], b[r]
+        for j in range(k):
+            slack = br - (ax * v[j, 0] + ay * v[j, 1])
+            rate = -(ax * v[j, 2] + ay * v[j, 3])
+            if slack > 0 and rate < 0 and slack < -rate * limit:
+                limit = slack / -rate
+    return min(1.0, tau * limit)
+
+
+class RegionSlack:
+    """What stage 2's barrier keeps positive (``OCP.slack``, for the line search's
+    fraction-to-boundary rule): b - A v of every footprint vertex v at knot t against the real
     (not padding) faces of its two barrier regions (rows (T+1, 3 faces) each, the knot's model
-    parameters): what the barrier keeps positive (``OCP.slack``, for the line search's
-    fraction-to-boundary rule)."""
-    F = faces
-    A = np.concatenate([rows1[:, :2 * F].reshape(-1, F, 2), rows2[:, :2 * F].reshape(-1, F, 2)], axis=1)
-    b = np.concatenate([rows1[:, 2 * F:], rows2[:, 2 * F:]], axis=1)  # (T+1, 2F)
-    real = np.any(A != 0, axis=2)  # padding rows are A = 0, b = 1
-    knot = np.nonzero(real)[0]
-    Ax, Ay, bb = A[real][:, 0:1], A[real][:, 1:2], b[real][:, None]
+    parameters). Calling it gives the slacks (N, k); :meth:`max_step` the rule's step bound in
+    one compiled pass (:func:`_max_step`; ``knot`` ascending)."""
 
-    def slack(xs: np.ndarray) -> np.ndarray:
-        verts = place_footprint(system.footprint, system.config(xs))[knot]  # (N, k, 2)
-        return bb - Ax * verts[:, :, 0] - Ay * verts[:, :, 1]
+    def __init__(self, system: HybridSystem, rows1: np.ndarray, rows2: np.ndarray, faces: int):
+        F = faces
+        A = np.concatenate([rows1[:, :2 * F].reshape(-1, F, 2), rows2[:, :2 * F].reshape(-1, F, 2)], axis=1)
+        b = np.concatenate([rows1[:, 2 * F:], rows2[:, 2 * F:]], axis=1)  # (T+1, 2F)
+        real = np.any(A != 0, axis=2)  # padding rows are A = 0, b = 1
+        self.system = system
+        self.knot = np.nonzero(real)[0].astype(np.int64)
+        self.A, self.b = np.ascontiguousarray(A[real], float), np.ascontiguousarray(b[real], float)
+        self.body = np.zeros((1, 2)) if system.footprint is None else np.ascontiguousarray(system.footprint, float)
 
-    return slack
+    def __call__(self, xs: np.ndarray) -> np.ndarray:
+        verts = place_footprint(self.system.footprint, self.system.config(xs))[self.knot]  # (N, k, 2)
+        return self.b[:, None] - self.A[:, 0:1] * verts[:, :, 0] - self.A[:, 1:2] * verts[:, :, 1]
+
+    def max_step(self, xs: np.ndarray, dx: np.ndarray, tau: float) -> float:
+        """tau times the largest step along dx (T+1, n) that keeps every slack positive to first
+        order, at most 1."""
+        ix, iy, ith = self.system.pose
+        return float(_max_step(self.knot, self.A, self.b, self.body, np.ascontiguousarray(xs, float),
+                               np.ascontiguousarray(dx, float), ix, iy, -1 if ith is None else ith, float(tau)))
 
 
 @model_cache
@@ -480,7 +528,7 @@ def stage2_ocp(system: HybridSystem, weights: ObjectiveWeights, x0: np.ndarray, 
     last = rows_after[-1:]
     terminal = np.concatenate([goal, tol, last[0], [mu]]).astype(float)
     per_mode = tuple(stage2_model(system, weights, faces, a) for a in range(system.n_modes))
-    slack_fn = _region_slack(system, np.concatenate([rows_before, last]), np.concatenate([rows_after, last]),
+    slack_fn = RegionSlack(system, np.concatenate([rows_before, last]), np.concatenate([rows_after, last]),
                              faces) if slack and mu > 0 else None
     return OCP(stage2_model(system, weights, faces), np.asarray(x0, float), params, terminal,
                system.lower[modes].copy(), system.upper[modes].copy(), models=per_mode, model_index=modes,

@@ -482,7 +482,9 @@ def test_line_search_options_are_validated():
     with pytest.raises(ValueError, match="alpha_start"):
         DDPOptions(alpha_start="half")
     with pytest.raises(ValueError, match="fraction_to_boundary"):
-        DDPOptions(fraction_to_boundary=1.0)
+        DDPOptions(fraction_to_boundary=-0.5)
+    with pytest.raises(ValueError, match="fraction_to_boundary"):
+        DDPOptions(fraction_to_boundary=float("nan"))
 
 
 def _wall_ocp(T: int = 40, mu: float = 1e-2):

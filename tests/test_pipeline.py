@@ -541,3 +541,41 @@ def test_stage2_implied_free_kernel_answers_as_the_numpy_test():
         assert got == numpy_test(A, b, free, xs, fp, ix, iy, ith, radius), trial
         seen.add(got)
     assert seen == {True, False}
+
+
+@pytest.mark.parametrize("name", ["box_pushing", "dubins_gears", "hybrid_integrator"])
+def test_stage2_max_step_is_the_first_order_boundary_of_the_region_slacks(name):
+    """Stage 2's line-search bound (``RegionSlack.max_step``, one kernel with the slacks' exact
+    rates) against central differences of the slacks themselves along dx: on random regions
+    (padding rows included), states and directions, tau times the least s / -ds over the slacks
+    that are positive and shrinking, at most 1 (a footprint, a point; with and without
+    orientation)."""
+    from chddp_opt.stage2 import RegionSlack
+    from chddp_opt.systems import make_system
+
+    system = make_system(name)
+    rng = np.random.default_rng(2)
+    bounded = 0
+    for trial in range(40):
+        T, F, n = int(rng.integers(1, 25)), int(rng.integers(1, 7)), system.n
+        rows = []
+        for _ in range(2):
+            A = rng.normal(size=(T + 1, F, 2))
+            A /= np.linalg.norm(A, axis=2, keepdims=True)
+            b = rng.uniform(0.5, 3.0, size=(T + 1, F))
+            pad = rng.random((T + 1, F)) < 0.3
+            A[pad], b[pad] = 0.0, 1.0
+            rows.append(np.hstack([A.reshape(T + 1, 2 * F), b]))
+        slack = RegionSlack(system, rows[0], rows[1], F)
+        xs = rng.normal(size=(T + 1, n)) * 0.3
+        dx = rng.normal(size=(T + 1, n)) * 10 ** rng.uniform(-1, 1)
+        tau = 0.995 if trial % 2 else 1.5
+        h = 1e-6
+        s0 = slack(xs)
+        ds = (slack(xs + h * dx) - slack(xs - h * dx)) / (2 * h)
+        shrinking = (s0 > 0) & (ds < 0)
+        want = min(1.0, tau * np.min(s0[shrinking] / -ds[shrinking])) if shrinking.any() else 1.0
+        got = slack.max_step(xs, dx, tau)
+        assert got == pytest.approx(want, rel=1e-6), trial
+        bounded += got < 1.0
+    assert 5 < bounded < 40  # both cases occur
