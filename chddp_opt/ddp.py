@@ -304,6 +304,38 @@ def _times_sparse(V, row, off, cols, out, nshape, cshape):
                 out[i, c] += V[i, q] * f
 
 
+@kernel(cache=True, nogil=True, inline="always")
+def _value_update(Qxx, Quu, Qux, K, rows, nk, QK, Vxx, nshape):
+    """Vxx = Qxx + sum over the rows r in rows[:nk] of K_r' (Quu K + Qux)_r + Qux_r' K_r (Quu K
+    once per knot; the other rows of K are exactly 0): each entry's sum in the order of r, so
+    the dense sums' bits. The loop over r (a run-time count) is outermost so that the n x n
+    entries accumulate side by side (independent additions) rather than one after another:
+    0.84-0.90x the backward pass's algebra for the stage-1 sizes of box pushing and the
+    integrator (where all rows are free, the unrolled chains of the caller are faster)."""
+    n = len(nshape)
+    for p in range(nk):
+        r = rows[p]
+        for j in range(n):
+            QK[r, j] = 0.0
+        for pc in range(nk):
+            c = rows[pc]
+            q = Quu[r, c]
+            for j in range(n):
+                QK[r, j] += q * K[c, j]
+    for i in range(n):
+        for j in range(i, n):
+            Vxx[i, j] = Qxx[i, j]
+    for p in range(nk):
+        r = rows[p]
+        for i in range(n):
+            kri, qri = K[r, i], Qux[r, i]
+            for j in range(i, n):
+                Vxx[i, j] += kri * (QK[r, j] + Qux[r, j]) + qri * K[r, j]
+    for i in range(n):
+        for j in range(i + 1, n):
+            Vxx[j, i] = Vxx[i, j]
+
+
 @kernel(sizes=("nshape", "mshape"), cache=True, nogil=True)
 def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, fxs, fws, recompute, mu, lower, upper,
               a, k, K, free, qp_iter, nshape, mshape):
@@ -460,22 +492,7 @@ def _backward(ctx, index, iw, w, argv, resv, xs, ws, params, rT, D, DT, fxs, fws
                     Vxx[i, j] = s
                     Vxx[j, i] = s
         else:  # the same sums without the zero rows' terms (each exactly 0), in the same order
-            for p in range(nk):
-                r = idx[p]
-                for j in range(n):
-                    qk = 0.0
-                    for pc in range(nk):
-                        c = idx[pc]
-                        qk += Quu[r, c] * Kt[c, j]
-                    QK[r, j] = qk
-            for i in range(n):
-                for j in range(i, n):
-                    s = Qxx[i, j]
-                    for p in range(nk):
-                        r = idx[p]
-                        s += Kt[r, i] * (QK[r, j] + Qux[r, j]) + Qux[r, i] * Kt[r, j]
-                    Vxx[i, j] = s
-                    Vxx[j, i] = s
+            _value_update(Qxx, Quu, Qux, Kt, idx, nk, QK, Vxx, nshape)
     return QP_OK, dV1, dV2, step_sum / T if T else 0.0
 
 
