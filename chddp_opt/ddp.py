@@ -310,8 +310,8 @@ def _value_update(Qxx, Quu, Qux, K, rows, nk, QK, Vxx, nshape):
     once per knot; the other rows of K are exactly 0): each entry's sum in the order of r, so
     the dense sums' bits. The loop over r (a run-time count) is outermost so that the n x n
     entries accumulate side by side (independent additions) rather than one after another:
-    0.84-0.90x the backward pass's algebra for the stage-1 sizes of box pushing and the
-    integrator (where all rows are free, the unrolled chains of the caller are faster)."""
+    0.84-0.95x the backward pass's algebra for the stage-1 sizes of box pushing (7 x 6) and
+    the integrator (10 x 9); where every row is free, the caller's unrolled chains are faster."""
     n = len(nshape)
     for p in range(nk):
         r = rows[p]

@@ -889,7 +889,10 @@ class OCP:
         model_index: (T,) ints in [0, len(models)).
         slack: optional function of the states (T+1, n) -> array of slacks that a barrier in the
             cost keeps positive (the cost is not finite where one is <= 0); the line search's
-            fraction-to-boundary rule uses it (:class:`~chddp_opt.ddp.DDPOptions`).
+            fraction-to-boundary rule uses it (:class:`~chddp_opt.ddp.DDPOptions`), through its
+            method ``max_step(xs, dx, tau)`` where it has one (the rule's bound along the
+            linearised rollout dx, e.g. :class:`chddp_opt.stage2.RegionSlack`), else by a
+            forward difference.
         knot_params, knot_terminal_params (derived): params and terminal_params followed by the
             model's bound run-time parameters (:meth:`KnotModel.knot_params`), what the
             compiled functions take.

@@ -54,7 +54,7 @@ class Stage2Options:
             below twice the step at which the linearised rollout reaches a region face
             (``fraction_to_boundary`` 2, :class:`~chddp_opt.ddp.DDPOptions`): on the larger
             shipped box problems that skips 60-73 % of the trials, most of which left the
-            barrier's domain, for 0.92-1.0x the one-thread solve time (README, Known
+            barrier's domain (stage 2 alone 0.83x the time on box_corridor; README, Known
             limitations).
         barrier_init, barrier_factor, barrier_min: the barrier weight mu starts at barrier_init
             and is multiplied by barrier_factor (in (0, 1)) after each DDP run down to barrier_min.
