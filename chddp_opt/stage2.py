@@ -320,6 +320,15 @@ def _region_calls(system: HybridSystem, par: ca.SX, blocks: list[int], faces: in
     return CallTerm(g, tuple(qs), tuple(active), gd, shared=ca.vertcat(*body) if body else ca.SX(0, 1))
 
 
+def _kernel_pose(system: HybridSystem) -> tuple[np.ndarray, int, int, int]:
+    """How stage 2's kernels take a system's geometry: the footprint's body-frame vertices
+    (k, 2; one vertex at the origin for a point) and the pose indices (ix, iy, ith; ith = -1:
+    no orientation)."""
+    ix, iy, ith = system.pose
+    body = np.zeros((1, 2)) if system.footprint is None else np.ascontiguousarray(system.footprint, float)
+    return body, ix, iy, -1 if ith is None else ith
+
+
 @kernel(cache=True, nogil=True)
 def _max_step(knot, A, b, fp, xs, dx, ix, iy, ith, tau) -> float:
     """tau times the largest alpha for which every slack b_r - a_r.v_j(xs[knot_r] + alpha
@@ -365,7 +374,7 @@ class RegionSlack:
         self.system = system
         self.knot = np.nonzero(real)[0].astype(np.int64)
         self.A, self.b = np.ascontiguousarray(A[real], float), np.ascontiguousarray(b[real], float)
-        self.body = np.zeros((1, 2)) if system.footprint is None else np.ascontiguousarray(system.footprint, float)
+        self.pose = _kernel_pose(system)
 
     def __call__(self, xs: np.ndarray) -> np.ndarray:
         verts = place_footprint(self.system.footprint, self.system.config(xs))[self.knot]  # (N, k, 2)
@@ -374,9 +383,9 @@ class RegionSlack:
     def max_step(self, xs: np.ndarray, dx: np.ndarray, tau: float) -> float:
         """tau times the largest step along dx (T+1, n) that keeps every slack positive to first
         order, at most 1."""
-        ix, iy, ith = self.system.pose
-        return float(_max_step(self.knot, self.A, self.b, self.body, np.ascontiguousarray(xs, float),
-                               np.ascontiguousarray(dx, float), ix, iy, -1 if ith is None else ith, float(tau)))
+        body, ix, iy, ith = self.pose
+        return float(_max_step(self.knot, self.A, self.b, body, np.ascontiguousarray(xs, float),
+                               np.ascontiguousarray(dx, float), ix, iy, ith, float(tau)))
 
 
 @model_cache
@@ -667,9 +676,7 @@ def _stage2_steps(system: HybridSystem, x0: np.ndarray, goal: np.ndarray, tol: n
         dth = np.abs((np.diff(xn[:, ith]) + np.pi) % (2 * np.pi) - np.pi)
         return radius * (1 - np.cos(dth / 2))
 
-    ix, iy = system.pose[:2]
-    body = np.zeros((1, 2)) if system.footprint is None else np.ascontiguousarray(system.footprint, float)
-    k_ith = -1 if ith is None else ith  # the kernel's "no orientation"
+    body, ix, iy, k_ith = _kernel_pose(system)
 
     def implied_free(xn: np.ndarray) -> bool:
         """Every segment's footprints lie in a free convex region with slack at least the
