@@ -407,6 +407,50 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None, one_th
     return rows
 
 
+
+def _job_name(qualname: str) -> str:
+    """A traced job's name without the wrappers: ``stage1_portfolio.<locals>.<lambda>`` ->
+    ``stage1_portfolio``."""
+    parts = [p for p in qualname.split(".") if p not in ("<locals>", "<lambda>", "<listcomp>")]
+    return ".".join(parts) or qualname
+
+
+def timeline(path: str | None = None, workers: int = 2, cache_dir: str | None = None) -> dict:
+    """Where a warm solve's wall time goes on threads: the problem (default: box_corridor) is
+    solved once untimed, then once with :func:`chddp_opt.threads.tracing` on.
+
+    Returns dict(problem, workers, wall_s, cpu_s (the process's CPU seconds during the solve),
+    utilisation = cpu_s / (workers x wall_s), timings (the result's), cost, jobs, busy_s). jobs:
+    one dict per job in start order (thread, depth, start_s and end_s from the solve's start,
+    cpu_s of the thread, job: the function that made it); busy_s: per thread, the CPU seconds of
+    its outermost jobs. A job on ``MainThread`` ran there because its ``run_all`` call had a
+    single job or one thread: nothing else ran beside it unless it made a pool itself."""
+    import tempfile
+    from dataclasses import replace
+
+    from . import threads
+    from .pipeline import SolveOptions, solve
+    from .problem import load_problem
+
+    path = path or os.path.join(os.path.dirname(shipped_problems()[0]), "box_corridor.yaml")
+    problem = load_problem(path)
+    with tempfile.TemporaryDirectory() as tmp:
+        options = replace(SolveOptions(seed=0, workers=workers), cache_dir=cache_dir or tmp)
+        solve(problem, options)
+        with threads.tracing() as trace:
+            c0, t0 = time.process_time(), time.perf_counter()
+            r = solve(problem, options)
+            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+    jobs = [dict(thread=name, depth=depth, start_s=round(a - t0, 4), end_s=round(b - t0, 4), cpu_s=round(c, 4),
+                 job=_job_name(q)) for name, depth, a, b, c, q in sorted(trace, key=lambda e: e[2])]
+    busy: dict[str, float] = {}
+    for j in jobs:
+        if j["depth"] == 0:
+            busy[j["thread"]] = round(busy.get(j["thread"], 0.0) + j["cpu_s"], 4)
+    return dict(problem=problem.name, workers=workers, wall_s=round(wall, 4), cpu_s=round(cpu, 4),
+                utilisation=round(cpu / (max(1, workers) * wall), 3), cost=r.cost,
+                timings={k: round(v, 4) for k, v in r.timings.items()}, jobs=jobs, busy_s=busy)
+
 _COLD_SCRIPT = """
 import json, sys, time
 t0 = time.perf_counter()

@@ -7,6 +7,7 @@
     chddp bench quality [--json] [PROBLEM.yaml ...]
     chddp bench scaling [--json] [--runs N] [--obstacles N,...] [--horizons T,...]
     chddp bench command [--json] [--runs N] [PROBLEM.yaml]
+    chddp bench timeline [--json] [PROBLEM.yaml]
     chddp compare PROBLEM.yaml [...] [--methods M,...] [--seeds N] [--workers N] [--out DIR]
     chddp simulate RESULT.json [--problem P.yaml] [--disturbance NAME=VALUE ...] [--rollouts N]
                    [--seed S] [--baseline OTHER.json ...] [--barrier-mu MU ...] [--plot OUT.png] [--json]
@@ -146,7 +147,7 @@ def _parser(command: str | None = None) -> argparse.ArgumentParser:
     s.add_argument("--debug", action="store_true", help="print the traceback of an internal error")
     s.set_defaults(func=_solve)
     b = sub.add_parser("bench", help="benchmarks")
-    b.add_argument("which", choices=("speed", "pipeline", "quality", "scaling", "command"))
+    b.add_argument("which", choices=("speed", "pipeline", "quality", "scaling", "command", "timeline"))
     b.add_argument("--json", action="store_true")
     b.add_argument("--runs", type=_int_in((1, 1000)), default=None, metavar="N",
                    help="repeats per problem or size (default: pipeline 5, scaling 1, command 7)")
@@ -574,6 +575,8 @@ def _bench(args) -> int:
         return _bench_scaling(args, bench)
     if args.which == "command":
         return _bench_command(args, bench)
+    if args.which == "timeline":
+        return _bench_timeline(args, bench)
     rows = bench.pipeline(args.problems or None, runs=args.runs or 5)
     if args.json:
         _out(json.dumps(rows))
@@ -607,6 +610,34 @@ def _bench_command(args, bench) -> int:
     else:
         _out(f"chddp solve {out['problem']}: min {out['min_s']:.2f} s, median {out['median_s']:.2f} s "
              f"of process over {out['runs']} runs (caches warm, after one untimed run)")
+    return EXIT_SOLVED
+
+
+def _bench_timeline(args, bench) -> int:
+    """When and on which thread each job of one warm solve ran (one problem)."""
+    from .problem import ProblemError
+
+    if len(args.problems) > 1:
+        _err("chddp: bench timeline: one problem at most")
+        return EXIT_BAD_INPUT
+    path = args.problems[0] if args.problems else None
+    if path is not None and not os.path.isfile(path):
+        _err(_one_line(f"chddp: bench timeline: {path}: no such problem file"))
+        return EXIT_BAD_INPUT
+    try:
+        out = bench.timeline(path)
+    except ProblemError as e:
+        _err(_one_line(f"chddp: bench timeline: {path}: {e}"))
+        return EXIT_BAD_INPUT
+    if args.json:
+        _out(json.dumps(out))
+        return EXIT_SOLVED
+    for j in out["jobs"]:
+        _out(f"{j['thread']:>16} {'  ' * j['depth']}{j['start_s']:7.3f} - {j['end_s']:7.3f} s  cpu {j['cpu_s']:6.3f}  "
+             f"{j['job']}")
+    busy = ", ".join(f"{k} {v:.3f}" for k, v in out["busy_s"].items())
+    _out(f"{out['problem']}: wall {out['wall_s']:.3f} s on {out['workers']} threads, CPU {out['cpu_s']:.3f} s "
+         f"(utilisation {out['utilisation']:.2f}); outermost jobs' CPU by thread: {busy}")
     return EXIT_SOLVED
 
 

@@ -11,16 +11,22 @@ the main thread only). :class:`Later` is a value one job sets and others wait fo
 queued jobs meanwhile. When that thread is interrupted, queued jobs are dropped, workers that
 ask it for something get :class:`Cancelled`, the running jobs end (each within one stage run)
 and the interruption is raised again: nothing is left half-built.
+
+:func:`tracing` records when and where each job ran (``bench.timeline`` prints it): where the
+wall time of a solve on threads goes.
 """
 
 from __future__ import annotations
 
 import os
 import threading
+import time
 from collections import deque
 from collections.abc import Callable
+from contextlib import contextmanager
 
-__all__ = ["Cancelled", "Later", "SYMBOLIC_LOCK", "lazy", "on_caller", "one_thread_per_solve", "run_all"]
+__all__ = ["Cancelled", "Later", "SYMBOLIC_LOCK", "lazy", "on_caller", "one_thread_per_solve", "run_all",
+           "tracing"]
 
 
 class lazy:  # noqa: N801 - used like functools.cached_property
@@ -65,7 +71,42 @@ class Cancelled(Exception):
     """The pool's calling thread was interrupted; this job's work is not needed any more."""
 
 
-_local = threading.local()  # .pool: the _Pool a thread works for
+_local = threading.local()  # .pool: the _Pool a thread works for; .depth: jobs it is inside (tracing)
+_trace: list | None = None  # the list tracing() yields, while it is active
+
+
+@contextmanager
+def tracing():
+    """Record every job :func:`run_all` runs while the block is active (on workers, and on
+    the calling thread when a call runs its jobs there itself). Yields a list that gets one
+    tuple per job as it ends: (thread name, depth, start, end, CPU seconds, job name). start
+    and end are ``time.perf_counter()`` values; depth counts the jobs the thread was already
+    inside (a worker waiting on a nested batch runs jobs inside its own); CPU seconds are the
+    thread's own (``time.thread_time``), nested jobs included. Not reentrant."""
+    global _trace
+    if _trace is not None:
+        raise RuntimeError("threads.tracing: already tracing")
+    _trace = []
+    try:
+        yield _trace
+    finally:
+        _trace = None
+
+
+def _call(job: Callable):
+    """job(), recorded when tracing."""
+    trace = _trace
+    if trace is None:
+        return job()
+    depth = getattr(_local, "depth", 0)
+    _local.depth = depth + 1
+    t0, c0 = time.perf_counter(), time.thread_time()
+    try:
+        return job()
+    finally:
+        _local.depth = depth
+        trace.append((threading.current_thread().name, depth, t0, time.perf_counter(), time.thread_time() - c0,
+                      getattr(job, "__qualname__", type(job).__name__)))
 
 #: held while building CasADi expressions or functions (its symbolic layer is not thread-safe):
 #: models, a system's mapped functions
@@ -101,7 +142,7 @@ class _Pool:
     def run(self, item) -> None:
         batch, i = item
         try:  # only workers run jobs: whatever a job raises (SystemExit too) is the batch's run_all's to raise
-            batch.results[i] = batch.jobs[i]()
+            batch.results[i] = _call(batch.jobs[i])
         except BaseException as e:  # noqa: BLE001 - a worker that died would leave the batch unfinished
             batch.errors[i] = e
         finally:
@@ -218,7 +259,7 @@ def run_all(jobs: list[Callable], workers: int) -> list:
     jobs = list(jobs)
     pool = getattr(_local, "pool", None)
     if pool is None and (int(workers) <= 1 or len(jobs) <= 1):
-        return [job() for job in jobs]
+        return [_call(job) for job in jobs]
     batch = _Batch(jobs)
     if pool is not None:  # nested: the jobs join the running pool
         with pool.cond:

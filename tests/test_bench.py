@@ -124,6 +124,19 @@ def test_pipeline_bench_reports_cold_and_warm():
     assert r["same_result"] and r["one_thread_median_s"] > 0  # threads change the time, not the plan
 
 
+def test_timeline_traces_a_solve_on_two_threads():
+    path = [p for p in bench.shipped_problems() if p.endswith("dubins_parking.yaml")][0]
+    out = bench.timeline(path, workers=2)
+    jobs = out["jobs"]
+    assert out["problem"] == "dubins_parking" and np.isfinite(out["cost"])
+    assert {j["thread"] for j in jobs} >= {"chddp-worker-0", "chddp-worker-1"}
+    assert all(0 <= j["start_s"] <= j["end_s"] <= out["wall_s"] + 1e-3 for j in jobs)
+    assert any(j["job"].startswith("stage1_portfolio") for j in jobs)
+    assert [j["start_s"] for j in jobs] == sorted(j["start_s"] for j in jobs)
+    assert 0 < out["utilisation"] <= 1.05  # CPU of two threads at most (and some slack for the clock)
+    assert sum(out["busy_s"].values()) <= out["cpu_s"] + 1e-2
+
+
 @pytest.mark.parametrize("name", ["box_pushing", "dubins_gears", "hybrid_integrator"])
 def test_kernel_sizes_are_the_sizes_of_the_stage_models(name):
     """warm_up compiles the DDP kernels for kernel_sizes: they must be the (n, m) of the models

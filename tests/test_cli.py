@@ -682,6 +682,22 @@ def test_bench_command_times_the_solve_command(tmp_path, capsys):
         assert rc == 2 and says in _one_stderr_line(err), (argv, err)
 
 
+def test_bench_timeline_prints_the_jobs_of_a_solve(tmp_path, capsys):
+    """`chddp bench timeline`: each job of a warm solve (thread, interval, CPU) and a summary
+    line; a missing or bad problem, or two problems, exit 2 in one line."""
+    parking = Path(__file__).resolve().parents[1] / "problems" / "dubins_parking.yaml"
+    rc, out, _ = _cli(["bench", "timeline", str(parking)], capsys)
+    lines = out.strip().splitlines()
+    assert rc == 0 and lines[-1].startswith("dubins_parking: wall ") and "chddp-worker-0" in out
+    assert any("stage1_portfolio" in line for line in lines[:-1])
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("system: nope\n")
+    for argv, says in ((["nope.yaml"], "no such problem file"), ([str(bad)], "bad.yaml"),
+                       ([str(parking), str(parking)], "one problem at most")):
+        rc, _, err = _cli(["bench", "timeline", *argv], capsys)
+        assert rc == 2 and says in _one_stderr_line(err), (argv, err)
+
+
 def test_a_solve_parses_without_the_batch_modules():
     """The parser of `chddp solve` (and bench, simulate) is made without importing compare,
     sweep and studies, whose parsers only those commands need; `chddp --help` lists them all."""

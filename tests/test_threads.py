@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chddp_opt.threads import Cancelled, Later, lazy, on_caller, run_all
+from chddp_opt.threads import Cancelled, Later, lazy, on_caller, run_all, tracing
 
 
 def test_results_in_order_and_equal_to_sequential():
@@ -28,6 +28,39 @@ def test_work_runs_on_several_threads_and_on_caller_on_the_calling_thread():
     run_all([job, job], 2)
     assert len(set(seen)) == 2  # the calling thread is one of the two workers
     assert caller == [threading.get_ident()] * 2
+
+
+def test_tracing_records_each_job_where_and_when_it_ran():
+    """One record per job, nested ones inside their parent's interval one level deeper, the
+    jobs of a one-job call on the calling thread; nothing recorded outside the block."""
+    def outer():
+        return run_all([lambda: time.sleep(0.02), lambda: time.sleep(0.02)], 2)
+
+    def spin():
+        t = time.thread_time()
+        while time.thread_time() - t < 0.02:
+            pass
+
+    with tracing() as trace:
+        run_all([outer, spin], 2)
+        run_all([spin], 2)  # one job: on this thread
+        with pytest.raises(RuntimeError, match="already tracing"):
+            with tracing():
+                pass
+    run_all([spin, spin], 2)
+    assert len(trace) == 5
+    by_name = {}
+    for rec in trace:
+        by_name.setdefault(rec[5].split(".")[-1], []).append(rec)
+    (o,) = by_name["outer"]
+    inner = by_name["<lambda>"]
+    assert len(inner) == 2 and o[1] == 0
+    for name, depth, start, end, cpu, _ in inner:  # the worker running outer may run one itself
+        assert o[2] <= start <= end <= o[3] and depth == (1 if name == o[0] else 0)
+    spins = by_name["spin"]
+    assert threading.current_thread().name in {r[0] for r in spins}  # the one-job call ran here
+    assert all(r[4] >= 0.015 for r in spins)  # each spun 20 ms of its own thread's CPU
+    assert all(r[4] < 0.01 for r in inner)  # sleeping costs no CPU
 
 
 def test_nested_jobs_join_the_pool():
