@@ -407,7 +407,6 @@ def pipeline(paths=None, runs: int = 5, cold_runs: int = 2, options=None, one_th
     return rows
 
 
-
 def _job_name(qualname: str) -> str:
     """A traced job's name without the wrappers: ``stage1_portfolio.<locals>.<lambda>`` ->
     ``stage1_portfolio``."""
@@ -450,6 +449,7 @@ def timeline(path: str | None = None, workers: int = 2, cache_dir: str | None = 
     return dict(problem=problem.name, workers=workers, wall_s=round(wall, 4), cpu_s=round(cpu, 4),
                 utilisation=round(cpu / (max(1, workers) * wall), 3), cost=r.cost,
                 timings={k: round(v, 4) for k, v in r.timings.items()}, jobs=jobs, busy_s=busy)
+
 
 _COLD_SCRIPT = """
 import json, sys, time

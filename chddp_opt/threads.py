@@ -108,6 +108,7 @@ def _call(job: Callable):
         trace.append((threading.current_thread().name, depth, t0, time.perf_counter(), time.thread_time() - c0,
                       getattr(job, "__qualname__", type(job).__name__)))
 
+
 #: held while building CasADi expressions or functions (its symbolic layer is not thread-safe):
 #: models, a system's mapped functions
 SYMBOLIC_LOCK = threading.RLock()
