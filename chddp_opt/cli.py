@@ -591,14 +591,23 @@ def _bench(args) -> int:
     return EXIT_SOLVED
 
 
-def _bench_command(args, bench) -> int:
-    """Wall time of `chddp solve PROBLEM` in fresh processes, caches warm (one problem)."""
+def _one_problem(args, which: str) -> tuple[bool, str | None]:
+    """The one problem file a bench command takes (None: its default), or (False, None) after
+    saying in one line what is wrong with the arguments."""
     if len(args.problems) > 1:
-        _err("chddp: bench command: one problem at most")
-        return EXIT_BAD_INPUT
+        _err(f"chddp: bench {which}: one problem at most")
+        return False, None
     path = args.problems[0] if args.problems else None
     if path is not None and not os.path.isfile(path):
-        _err(_one_line(f"chddp: bench command: {path}: no such problem file"))
+        _err(_one_line(f"chddp: bench {which}: {path}: no such problem file"))
+        return False, None
+    return True, path
+
+
+def _bench_command(args, bench) -> int:
+    """Wall time of `chddp solve PROBLEM` in fresh processes, caches warm (one problem)."""
+    ok, path = _one_problem(args, "command")
+    if not ok:
         return EXIT_BAD_INPUT
     try:
         out = bench.command_time(path, runs=args.runs or 7)
@@ -617,12 +626,8 @@ def _bench_timeline(args, bench) -> int:
     """When and on which thread each job of one warm solve ran (one problem)."""
     from .problem import ProblemError
 
-    if len(args.problems) > 1:
-        _err("chddp: bench timeline: one problem at most")
-        return EXIT_BAD_INPUT
-    path = args.problems[0] if args.problems else None
-    if path is not None and not os.path.isfile(path):
-        _err(_one_line(f"chddp: bench timeline: {path}: no such problem file"))
+    ok, path = _one_problem(args, "timeline")
+    if not ok:
         return EXIT_BAD_INPUT
     try:
         out = bench.timeline(path)
