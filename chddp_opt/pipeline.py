@@ -134,7 +134,7 @@ class SolveOptions:
         workers: threads for the independent stage runs (the horizon search, the stage-1
             portfolio, the stage-2 runs of its mode sequences, the other seeds (their plain
             stage-1 runs beside the portfolio, the rest beside the shortest seed's stage 2),
-            the merge search's next lengths speculatively;
+            the merge search's next lengths speculatively once a trial has failed;
             :mod:`chddp_opt.threads`); None: ``$CHDDP_THREADS``, else
             min(2, CPU count) (batch runs set 1 in their worker processes); 1: one after the
             other. The result does not depend on it (each run is pure in its arguments and
@@ -713,20 +713,24 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
                 e.set()
         return tr.iterations + s2.record.iterations, s2, sc
 
-    # Speculative: the trials of the next lengths run side by side from the current plan, as if
-    # each before them fails (most do); they are read in order, and after a success the rest
-    # are run again from the new plan (the ones still running stop at their next DDP
-    # iteration: nothing would read them). A trial is pure in its arguments, so the plans and
-    # the record are those of trying one length after another.
+    # Speculative, once a trial has failed: the trials of the next lengths run side by side
+    # from the current plan, as if each before them fails; they are read in order, and after a
+    # success the rest are run again from the new plan (the ones still running stop at their
+    # next DDP iteration: nothing would read them). Until a failure, one trial at a time: a
+    # search's first trial mostly succeeds (32 of the 54 searches of the 81 study problems),
+    # and a trial beside another runs 25-35 % slower, so a speculative trial beside a success
+    # only slows it. A trial is pure in its arguments, so the plans and the record are those of
+    # trying one length after another.
     current, plans, tried, iterations = cand, [], [], 0
     lengths = list(opts.modes_min_lengths)
+    failed = False  # a trial read so far has failed: speculate from now on
     while lengths:
         merged = [merge_short_segments(current.modes, L) for L in lengths]
         distinct = []  # the trials to run: each new mode sequence once, as many as there are threads
         for modes in merged:
             if not np.array_equal(modes, current.modes) and not any(np.array_equal(modes, d) for d in distinct):
                 distinct.append(modes)
-        distinct = distinct[:ctx.options.threads]
+        distinct = distinct[:ctx.options.threads if failed else 1]
         stale = [threading.Event() for _ in distinct]
         try:
             done = run_all(ctx, [lambda cur=current, md=md, i=i, st=stale: trial(cur, md, st[i], st[i + 1:])
@@ -747,6 +751,7 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
             iterations += its
             tried.append(int(L))
             if s2.ddp is None:
+                failed = True
                 continue
             c = replace(current, stage2=s2, us=s2.ddp.ws, modes=modes, score=sc,
                         origin="stage 2", note=f"{cand.note}; merged runs shorter than {L} knots".lstrip("; "))
@@ -754,6 +759,7 @@ def merge_search(ctx: Context, cand: Candidate) -> tuple[list[Candidate], StageR
                 plans.append(c)
                 current = c
                 break
+            failed = True
         if ctx.expired():  # the next length would not start
             break
         lengths = lengths[read:]

@@ -275,23 +275,42 @@ def test_a_searched_horizon_on_threads_gives_the_sequential_plans(tmp_path):
     np.testing.assert_array_equal(two.us, one.us)
 
 
-def test_speculative_merge_search_gives_the_sequential_plans(tmp_path):
-    """integrator_maze's mode-sequence search merges runs shorter than 3 and 10 knots (both
-    valid) and then 25 (not): with 2 or 3 threads the later lengths run speculatively from the
-    plan before them and are run again after each success; the plans and the search's record
-    (lengths tried, iterations) are those of one thread, trying one length after another."""
-    from chddp_opt.pipeline import SolveOptions, solve
-    from chddp_opt.problem import load_problem
+def _merge_trials(trace) -> list[tuple[float, float]]:
+    """(start, end) of the merge search's trials in a threads.tracing() record, by start."""
+    return sorted((t0, t1) for _, _, t0, t1, _, job in trace if job.startswith("merge_search."))
 
-    problem = load_problem(Path(__file__).resolve().parents[1] / "problems" / "integrator_maze.yaml")
-    runs = [solve(problem, SolveOptions(workers=w, cache_dir=str(tmp_path))) for w in (1, 2, 3)]
-    records = [[(c.modes_record.iterations, c.modes_record.details) for c in r.candidates
-                if c.modes_record is not None] for r in runs]
-    assert records[0] and records[0][0][1]["tried"] == [3, 10, 25] and records[0][0][1]["valid"] == 2
-    assert records[1] == records[0] and records[2] == records[0]
-    for r in runs[1:]:
-        assert [c.cost for c in r.candidates] == [c.cost for c in runs[0].candidates]
-        np.testing.assert_array_equal(r.us, runs[0].us)
+
+def test_speculative_merge_search_gives_the_sequential_plans(tmp_path):
+    """The mode-sequence search tries lengths 3, 10, 25 one after another; on threads the next
+    lengths' trials run side by side from the current plan once a trial has failed (not
+    before: beside a success they only slow it), and are run again after each success. The
+    plans and the search's record (lengths tried, iterations) are those of one thread.
+
+    integrator_maze: 3 and 10 valid, then 25 not (success first: one trial at a time on any
+    number of threads); random hybrid_integrator seed 9: no stage-2 result for any of the
+    three (after the first, the other two side by side)."""
+    from chddp_opt import threads
+    from chddp_opt.pipeline import SolveOptions, solve
+    from chddp_opt.problem import load_problem, random_problem
+
+    maze = load_problem(Path(__file__).resolve().parents[1] / "problems" / "integrator_maze.yaml")
+    for problem, valid, overlapping in ((maze, 2, 0), (random_problem(9, "hybrid_integrator"), 0, 1)):
+        runs, traces = [], []
+        for w in (1, 2, 3):
+            with threads.tracing() as trace:
+                runs.append(solve(problem, SolveOptions(workers=w, cache_dir=str(tmp_path))))
+            traces.append(_merge_trials(trace))
+        records = [[(c.modes_record.iterations, c.modes_record.details) for c in r.candidates
+                    if c.modes_record is not None] for r in runs]
+        assert len(records[0]) == valid and records[1] == records[0] and records[2] == records[0]
+        if valid:
+            assert records[0][0][1]["tried"] == [3, 10, 25] and records[0][0][1]["valid"] == valid
+        for r in runs[1:]:
+            assert [c.cost for c in r.candidates] == [c.cost for c in runs[0].candidates]
+            np.testing.assert_array_equal(r.us, runs[0].us)
+        assert [len(t) for t in traces] == [3, 3, 3]  # a trial per length (none stale here)
+        for trials in traces[1:]:  # on threads: the trials that start before the one before ends
+            assert sum(b[0] < a[1] for a, b in zip(trials, trials[1:])) == overlapping
 
 
 def test_a_first_solve_on_threads_with_an_empty_compile_cache_ends(tmp_path):
