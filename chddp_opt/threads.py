@@ -26,7 +26,7 @@ from collections.abc import Callable
 from contextlib import contextmanager
 
 __all__ = ["Cancelled", "Later", "SYMBOLIC_LOCK", "lazy", "on_caller", "one_thread_per_solve", "run_all",
-           "tracing"]
+           "run_with_spares", "tracing"]
 
 
 class lazy:  # noqa: N801 - used like functools.cached_property
@@ -298,6 +298,41 @@ def run_all(jobs: list[Callable], workers: int) -> list:
         _local.pool, _local.caller = None, False
     _close(pool, threads)
     return _results(batch)
+
+
+def run_with_spares(first: list[Callable], spares: list[Callable], failed: Callable[[object], bool],
+                    workers: int) -> list:
+    """The results of the jobs ``first`` and of the spares the rule "one after another, each
+    spare while fewer than len(first) of the results so far are successes" runs, in that
+    order; a result is a success unless ``failed(result)`` holds or it is None (a job that did
+    not run: it neither succeeds nor calls up a spare).
+
+    So spares[j] runs exactly when the jobs before it hold j + 1 failures, and each failure
+    calls up the next spare at once: on threads it starts as soon as a thread is free of the
+    first jobs, rather than after the last of them (they may be long). Each of len(first)
+    jobs on the pool takes the next first job, else a called-up spare, until none is left;
+    on one thread that is the rule's order. Jobs must be pure for the results to be the
+    rule's on any number of threads."""
+    lock = threading.Lock()
+    results: dict = {}
+    todo = list(range(len(first)))[::-1]  # a stack: the next first job on top, spares below
+    called = [len(first)]  # spares are called up in order
+
+    def runs() -> None:
+        while True:
+            with lock:
+                if not todo:
+                    return
+                i = todo.pop()
+            r = results[i] = first[i]() if i < len(first) else spares[i - len(first)]()
+            if r is not None and failed(r):
+                with lock:
+                    if called[0] < len(first) + len(spares):
+                        todo.insert(0, called[0])
+                        called[0] += 1
+
+    run_all([runs] * len(first), workers)
+    return [results[i] for i in range(called[0])]
 
 
 def _close(pool: _Pool, threads: list) -> None:

@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from chddp_opt.threads import Cancelled, Later, lazy, on_caller, run_all, tracing
+from chddp_opt.threads import Cancelled, Later, lazy, on_caller, run_all, run_with_spares, tracing
 
 
 def test_results_in_order_and_equal_to_sequential():
@@ -144,6 +144,58 @@ def test_a_worker_waiting_for_a_later_value_ends_when_the_caller_is_interrupted(
     with pytest.raises(KeyboardInterrupt):
         run_all([setter, waiter], 2)
     assert outcome in ([None], ["cancelled"]) and time.perf_counter() - t < 5
+
+
+def _spares_rule(outcomes: list, k: int) -> list[int]:
+    """The indices the rule of run_with_spares runs, one job after another: the first k, then
+    each spare while fewer than k of those before it succeeded."""
+    ran = list(range(k))
+    for j in range(k, len(outcomes)):
+        if sum(outcomes[i] for i in ran) >= k:
+            break
+        ran.append(j)
+    return ran
+
+
+def test_spares_run_as_the_one_by_one_rule_runs_them():
+    """Every success/failure pattern of 3 first jobs and 3 spares, with a job's length drawn at
+    random, on 1 to 3 threads: the jobs run and their results are the rule's, each job once."""
+    import itertools
+    import random
+
+    rng = random.Random(0)
+    for outcomes in itertools.product((True, False), repeat=6):
+        for workers in (1, 2, 3):
+            ran, delays = [], [rng.choice((0.0, 0.0005, 0.002)) for _ in outcomes]
+
+            def job(i):
+                time.sleep(delays[i])
+                ran.append(i)
+                return (i, outcomes[i])
+
+            jobs = [lambda i=i: job(i) for i in range(6)]
+            out = run_with_spares(jobs[:3], jobs[3:], lambda r: not r[1], workers)
+            want = _spares_rule(list(outcomes), 3)
+            assert [r[0] for r in out] == want and sorted(ran) == want, (outcomes, workers)
+    # a job that did not run (None: the time limit) neither succeeds nor calls up a spare
+    out = run_with_spares([lambda: None, lambda: False], [lambda: True, lambda: True], lambda r: not r, 2)
+    assert out == [None, False, True]
+
+
+def test_a_spare_starts_beside_a_long_first_job():
+    """On two threads a failure's spare starts while a first job still runs (it need not wait
+    for the last of them): here the long first job ends only once the spare has started."""
+    started = threading.Event()
+
+    def long():
+        return started.wait(10)  # True: the spare started while this one ran
+
+    def spare():
+        started.set()
+        return True
+
+    out = _within(20, lambda: run_with_spares([long, lambda: False], [spare], lambda r: not r, 2))
+    assert out == [True, False, True]
 
 
 def test_a_job_error_is_raised():
