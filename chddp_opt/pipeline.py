@@ -920,39 +920,17 @@ def solve(problem: Problem, options: SolveOptions = SolveOptions()) -> Result:
             anchor.set(None if started is None else _anchor(ctx, started, picked0))
         return stage2_plans(ctx, seeds[0], T0, ref0, entries0, work, started=started), work
 
-    def other_stage1(k: int, sp: SeedPath, known: dict | None) -> tuple | None:
+    def other_seed(k: int, sp: SeedPath, known: dict | None) -> tuple[list, dict] | None:
         # known: its plain run ({} when not made yet; None: the time limit stopped it)
         if known is None or expired(f"the stages of homotopy seed {k} of {len(seeds)}"):
             return None
         work = {}
-        return stage1_portfolio(ctx, sp, horizon(sp), starts=others, work=work, known=known), work
-
-    def other_stage2(sp: SeedPath, s1: tuple | None) -> tuple[list, dict] | None:
-        if s1 is None:
-            return None
-        (ref, entries), work = s1
+        ref, entries = stage1_portfolio(ctx, sp, horizon(sp), starts=others, work=work, known=known)
         return stage2_plans(ctx, sp, horizon(sp), ref, entries, work, anchor.get()), work
 
-    later_seeds = list(zip(range(2, len(seeds) + 1), seeds[1:], plains))
-
-    def other_seeds() -> list:
-        # on threads, the other seeds' stage 1, then (the anchor set) their stage 2, so that no
-        # job waits with another seed's work under it: with one job per seed, a worker waiting
-        # for the anchor in one took up the next seed's whole job, and its own seed's stage 2
-        # waited for that to end (on box_easy the other thread was then idle 0.15 s)
-        s1 = run_all(ctx, [lambda k=k, sp=sp, kn=kn: other_stage1(k, sp, kn) for k, sp, kn in later_seeds])
-        if any(r is not None for r in s1):
-            anchor.get()
-        return run_all(ctx, [lambda sp=sp, r=r: other_stage2(sp, r) for (_, sp, _), r in zip(later_seeds, s1)])
-
-    if early and later_seeds:
-        first, others_out = run_all(ctx, [first_seed, other_seeds])
-        outs = [first] + others_out
-    else:  # one thread: each seed's stages together, so that a time limit cuts the same runs
-        outs = run_all(ctx, [first_seed] + [lambda k=k, sp=sp, kn=kn: other_stage2(sp, other_stage1(k, sp, kn))
-                                            for k, sp, kn in later_seeds])
     candidates = []
-    for out in outs:
+    for out in run_all(ctx, [first_seed] + [lambda k=k, sp=sp, kn=kn: other_seed(k, sp, kn)
+                                            for k, sp, kn in zip(range(2, len(seeds) + 1), seeds[1:], plains)]):
         if out is None:
             break
         candidates += out[0]
