@@ -138,6 +138,12 @@ class _Pool:
                 if item[0] is batch:
                     self.queue.remove(item)
                     return item
+        # oldest first, for waiting threads too: a job queued before a batch is taken before any
+        # of that batch's jobs. So when the job that will set a Later waits for its own batch
+        # while another thread runs one of its jobs, the jobs queued before that batch are taken
+        # already, and the pipeline queues the jobs that wait for its Later (each other seed's,
+        # waiting for the pruning anchor) before the setter's batch: the setter never takes one
+        # up under itself. Newest first hung a solve that way.
         return self.queue.popleft() if self.queue else None
 
     def run(self, item) -> None:
