@@ -109,6 +109,22 @@ def test_workers_waiting_for_a_later_value_run_the_queued_job_that_sets_it():
     assert out == [[42, 42, "set"]]
 
 
+def test_the_job_that_sets_a_later_value_does_not_take_up_a_job_waiting_for_it():
+    """The pipeline's shape: the first job sets a value after a nested batch (the pruning
+    anchor after the shortest seed's first stage-2 runs), the others wait for it (the other
+    seeds). A thread waiting for the value runs queued jobs, the setter waiting for its batch
+    too; if the setter took up a waiting job under itself, nothing could set the value (a
+    waiting thread taking the newest queued job did that)."""
+    def setter():  # the last of its batch long: the setter runs out of its own jobs first
+        run_all([lambda d=d: time.sleep(d) for d in (0.01, 0.01, 0.2)], 2)
+        later.set(1)
+        return "set"
+
+    for _ in range(3):
+        later = Later()
+        assert _within(20, lambda: run_all([setter, later.get, later.get], 2)) == ["set", 1, 1]
+
+
 def test_a_later_value_on_one_thread_must_be_set_before_it_is_read():
     later = Later()
     with pytest.raises(RuntimeError, match="not set"):
