@@ -308,12 +308,13 @@ def run_all(jobs: list[Callable], workers: int) -> list:
 
 def run_with_spares(first: list[Callable], spares: list[Callable], failed: Callable[[object], bool],
                     workers: int) -> list:
-    """The results of the jobs ``first`` and of the spares the rule "one after another, each
-    spare while fewer than len(first) of the results so far are successes" runs, in that
-    order; a result is a success unless ``failed(result)`` holds or it is None (a job that did
-    not run: it neither succeeds nor calls up a spare).
+    """The results of the jobs ``first`` and of the spares that the rule "the first jobs, then
+    each spare in turn while fewer than len(first) of the results before it succeeded" runs,
+    in that order. A result fails when ``failed(result)`` holds; None (a job that did not run:
+    a time limit) neither succeeds nor fails and calls up no spare, so the results are the
+    rule's up to the first None (the pipeline reads no further).
 
-    So spares[j] runs exactly when the jobs before it hold j + 1 failures, and each failure
+    So spares[j] runs exactly when the results before it hold j + 1 failures, and each failure
     calls up the next spare at once: on threads it starts as soon as a thread is free of the
     first jobs, rather than after the last of them (they may be long). Each of len(first)
     jobs on the pool takes the next first job, else a called-up spare, until none is left;
