@@ -321,25 +321,27 @@ def run_with_spares(first: list[Callable], spares: list[Callable], failed: Calla
     on one thread that is the rule's order. Jobs must be pure for the results to be the
     rule's on any number of threads."""
     lock = threading.Lock()
+    jobs = first + spares
     results: dict = {}
-    todo = list(range(len(first)))[::-1]  # a stack: the next first job on top, spares below
-    called = [len(first)]  # spares are called up in order
+    todo = deque(range(len(first)))  # the first jobs not started, then the spares called up
+    called = len(first)  # the index of the next spare to call up
 
     def runs() -> None:
+        nonlocal called
         while True:
             with lock:
                 if not todo:
                     return
-                i = todo.pop()
-            r = results[i] = first[i]() if i < len(first) else spares[i - len(first)]()
+                i = todo.popleft()
+            r = results[i] = jobs[i]()
             if r is not None and failed(r):
                 with lock:
-                    if called[0] < len(first) + len(spares):
-                        todo.insert(0, called[0])
-                        called[0] += 1
+                    if called < len(jobs):
+                        todo.append(called)
+                        called += 1
 
     run_all([runs] * len(first), workers)
-    return [results[i] for i in range(called[0])]
+    return [results[i] for i in range(called)]
 
 
 def _close(pool: _Pool, threads: list) -> None:
